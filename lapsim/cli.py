@@ -88,7 +88,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "rerunning the same command resumes it.")
     p.add_argument("task", choices=task_names(), help="the task")
     p.add_argument("--n", type=int, required=True, help="number of successful demonstrations")
-    from lapsim.record.operator import SUBJECTS
+    from lapsim.operators.subjects import SUBJECTS
 
     p.add_argument("--subject", default="S1", choices=list(SUBJECTS),
                    help="synthetic subject profile (default: %(default)s)")

@@ -23,7 +23,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from lapsim.errors import LapsimError
-from lapsim.io import atomic_write_json
+from lapsim.io import atomic_write_json, json_ready
 from lapsim.report import format_table
 
 REPO = Path(__file__).resolve().parents[1]
@@ -172,13 +172,13 @@ def run_demo(args: argparse.Namespace) -> int:
     hmc_text = "(skipped: --hmc-runs 0)"
     hmc = None
     if args.hmc_runs > 0:
-        from lapsim.envs.hmc import _plain, format_hmc_table, hmc_table
+        from lapsim.envs.hmc import format_hmc_table, hmc_table
 
         hmc = hmc_table({"pin_transfer": str(paths["pin_transfer"]), "running_suture": str(paths["running_suture"])},
                         max_runs=args.hmc_runs, workers=args.workers, progress=False,
                         recognizer_params={"max_states": 20})
         hmc_text = format_hmc_table(hmc)
-        atomic_write_json(out / "hmc_table.json", _plain(hmc))
+        atomic_write_json(out / "hmc_table.json", json_ready(hmc))
     timings["hmc_s"] = time.perf_counter() - t
     bar.update()
 

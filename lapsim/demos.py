@@ -11,11 +11,9 @@ the file and the field.
 
 from __future__ import annotations
 
-import io
 import json
 import math
 import os
-import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator, Mapping, Sequence
@@ -24,7 +22,7 @@ import numpy as np
 
 from lapsim import __version__
 from lapsim.errors import LapsimError
-from lapsim.io import atomic_write_bytes, atomic_write_json, load_json, load_npz, npz_bytes
+from lapsim.io import atomic_write_bytes, atomic_write_json, json_ready, load_json, load_npz, npz_bytes
 
 __all__ = [
     "FILE_FIELDS", "JOINT_UNITS", "MANIFEST_NAME", "SCHEMA_VERSION", "DemoSet", "Demonstration", "Event",
@@ -195,28 +193,6 @@ def _events_to_arrays(events: Sequence[Any]) -> dict[str, np.ndarray]:
             "event_arm": ustr(arms), "event_detail": ustr(details)}
 
 
-def _json_safe(obj: Any, where: str) -> Any:
-    """Meta must be plain JSON: convert numpy scalars/arrays, refuse NaN and unknown types."""
-    if isinstance(obj, Mapping):
-        return {str(k): _json_safe(v, f"{where}.{k}") for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_json_safe(v, where) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _json_safe(obj.tolist(), where)
-    if isinstance(obj, (bool, np.bool_)):
-        return bool(obj)
-    if isinstance(obj, (int, np.integer)):
-        return int(obj)
-    if isinstance(obj, (float, np.floating)):
-        if not math.isfinite(float(obj)):
-            raise LapsimError(f"{where}: non-finite number {obj!r} cannot be stored as JSON")
-        return float(obj)
-    if obj is None or isinstance(obj, str):
-        return obj
-    if isinstance(obj, Path):
-        return str(obj)
-    raise LapsimError(f"{where}: value of type {type(obj).__name__} cannot be stored as JSON")
-
 
 def demo_to_arrays(demo: Demonstration, joint_names: Sequence[str], arms: Sequence[str] | None = None,
                    precision: str = "float64") -> dict[str, np.ndarray]:
@@ -230,7 +206,7 @@ def demo_to_arrays(demo: Demonstration, joint_names: Sequence[str], arms: Sequen
         "schema_version": np.array(SCHEMA_VERSION, dtype=np.int64),
         "name": np.array(str(demo.name)),
         "success": np.array(bool(demo.success)),
-        "meta": np.array(json.dumps(_json_safe(demo.meta, "meta"), sort_keys=True, allow_nan=False)),
+        "meta": np.array(json.dumps(json_ready(demo.meta, nonfinite="raise", where="meta"), sort_keys=True, allow_nan=False)),
         "joint_names": np.array(list(joint_names), dtype=f"<U{max([1] + [len(n) for n in joint_names])}"),
         "arms": np.array(list(arms), dtype=f"<U{max([1] + [len(a) for a in arms])}"),
     }
@@ -414,7 +390,7 @@ def build_manifest(*, task: str, robot: str, rate: float, arms: Sequence[str], j
                    extra: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """A manifest dict; ``files`` entries hold name, subject, seed, success, n_samples."""
     automatable = [False] * len(subtasks) if automatable is None else [bool(a) for a in automatable]
-    entries = [_json_safe(dict(f), "files") for f in files]
+    entries = [json_ready(dict(f), nonfinite="raise", where="files") for f in files]
     subjects = []
     for f in entries:
         if f.get("subject") not in subjects:
@@ -431,14 +407,14 @@ def build_manifest(*, task: str, robot: str, rate: float, arms: Sequence[str], j
         "automatable": automatable,
         "subjects": subjects,
         "files": entries,
-        "excluded": _json_safe(dict(excluded or {"count": 0, "seeds": []}), "excluded"),
+        "excluded": json_ready(dict(excluded or {"count": 0, "seeds": []}), nonfinite="raise", where="excluded"),
         "created_by": f"lapsim {__version__}",
     }
     if extra:
         for k, v in extra.items():
             if k in manifest:
                 raise LapsimError(f"manifest field {k!r} is reserved")
-            manifest[k] = _json_safe(v, k)
+            manifest[k] = json_ready(v, nonfinite="raise", where=k)
     _validate_manifest(manifest, "manifest")
     return manifest
 

@@ -6,11 +6,12 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import os
 import tempfile
 import zipfile
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Literal, Mapping
 
 import numpy as np
 
@@ -65,6 +66,38 @@ def atomic_write_bytes(path: str | os.PathLike, payload: bytes) -> Path:
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
     return atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def json_ready(obj: Any, *, nonfinite: Literal["null", "raise"] = "null", where: str = "value") -> Any:
+    """``obj`` as plain JSON data: mappings (keys made strings), lists, numpy scalars and arrays, paths.
+
+    The one JSON cleaner of the package. ``nonfinite="null"`` (reports) writes NaN and infinities as
+    ``null``; ``nonfinite="raise"`` (stored data, such as a demonstration's meta) refuses them, naming
+    ``where`` (the field, extended with the keys on the way down). A value of any other type is refused
+    the same way.
+    """
+    if isinstance(obj, Mapping):
+        return {str(k): json_ready(v, nonfinite=nonfinite, where=f"{where}.{k}") for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_ready(v, nonfinite=nonfinite, where=where) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return json_ready(obj.tolist(), nonfinite=nonfinite, where=where)
+    if isinstance(obj, (bool, np.bool_)):
+        return bool(obj)
+    if isinstance(obj, (int, np.integer)):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        v = float(obj)
+        if math.isfinite(v):
+            return v
+        if nonfinite == "raise":
+            raise LapsimError(f"{where}: non-finite number {obj!r} cannot be stored as JSON")
+        return None
+    if obj is None or isinstance(obj, str):
+        return obj
+    if isinstance(obj, Path):
+        return str(obj)
+    raise LapsimError(f"{where}: value of type {type(obj).__name__} cannot be stored as JSON")
 
 
 def atomic_write_json(path: str | os.PathLike, obj: Any) -> Path:

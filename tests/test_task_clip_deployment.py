@@ -11,7 +11,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from lapsim.record.operator import Operator, subject
+from lapsim.operators.subjects import Operator, subject
 from lapsim.tasks import get_task
 from lapsim.tasks.base import perform
 from lapsim.tasks.clip_deployment import ClipDeployment

@@ -15,7 +15,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from lapsim.record.operator import Operator, subject
+from lapsim.operators.subjects import Operator, subject
 from lapsim.tasks.base import perform
 from lapsim.tasks.pin_transfer import PinTransfer
 

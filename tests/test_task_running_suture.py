@@ -17,7 +17,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from lapsim.record.operator import Operator, subject
+from lapsim.operators.subjects import Operator, subject
 from lapsim.sim.task_proxies import NeedlePassDetector
 from lapsim.tasks.base import perform
 from lapsim.tasks.running_suture import RunningSuture

@@ -1,11 +1,11 @@
 """The human-machine collaboration experiment of paper 002 (section VI, Table III): ``lapsim reproduce hmc-table``.
 
 The pin task and the running suture, each performed by the synthetic operator (the task's scripted oracle
-driven by an :class:`lapsim.record.operator.Operator` of the demonstration set's subject and seed):
+driven by an :class:`lapsim.operators.subjects.Operator` of the demonstration set's subject and seed):
 
 - **manual**: the operator performs every subtask; the master manipulators follow every motion of the tools
   (3:1 scaling, clutching when the hand nears the edge of the master's workspace;
-  :class:`lapsim.record.master.MasterConsole`);
+  :class:`lapsim.operators.master.MasterConsole`);
 - **HMC**: the same operator with :class:`lapsim.envs.collaboration.CollaborationWrapper`: the operator performs
   the manual subtasks; when the recognizer finds a manual subtask complete, the learned averaged motion of the
   next subtask executes relative to the tool tip (Eq. 4) and the operator's hand stays still meanwhile; the
@@ -42,6 +42,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from lapsim.errors import LapsimError
+from lapsim.io import json_ready
 
 #: paper 002, Table III (mm), section VI (travel reduction, times in s)
 PAPER = {
@@ -92,7 +93,7 @@ def perform_condition(task_name: str, subject_name: str, seed: int, models=None,
     :class:`lapsim.envs.collaboration.CollaborationModels`). Returns the analysed master's positions (m), the
     outcome, the time, the clutch count and the recognition triggers with their delays."""
     from lapsim.envs.core import LapsimEnv
-    from lapsim.record.operator import Operator, subject
+    from lapsim.operators.subjects import Operator, subject
     from lapsim.tasks import get_task
     from lapsim.tasks.base import Sampler
     from lapsim.tasks.motion import OracleFailure
@@ -404,17 +405,6 @@ def add_hmc_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParse
     return parser
 
 
-def _plain(result: dict[str, Any]) -> dict[str, Any]:
-    def clean(v):
-        if isinstance(v, float) and not np.isfinite(v):
-            return None
-        if isinstance(v, dict):
-            return {k: clean(x) for k, x in v.items()}
-        if isinstance(v, (list, tuple)):
-            return [clean(x) for x in v]
-        return v
-    return clean(result)
-
 
 def run_hmc(args: argparse.Namespace) -> int:
     """``lapsim reproduce hmc-table``: print the table; 0 on success."""
@@ -436,7 +426,7 @@ def run_hmc(args: argparse.Namespace) -> int:
                        recognizer_params=None if args.max_states is None else {"max_states": int(args.max_states)})
     print_hmc_table(result)
     if args.json:
-        atomic_write_json(args.json, _plain(result))
+        atomic_write_json(args.json, json_ready(result))
     return 0
 
 

@@ -1,7 +1,7 @@
 """Policies that play through a :class:`lapsim.envs.core.LapsimEnv`, and an episode runner.
 
 - :class:`OraclePolicy`: the task's scripted closed-loop oracle, driven by a synthetic operator
-  (:class:`lapsim.record.operator.Operator`), turned into the environment's actions: each control step
+  (:class:`lapsim.operators.subjects.Operator`), turned into the environment's actions: each control step
   the oracle's joint-target command becomes the action that moves the env's targets there
   (:meth:`LapsimEnv.action_for_targets`; the increment saturates at the action scale). The oracle
   reads the live scene, so it is (re)started automatically after every ``env.reset``. ``label``,
@@ -28,7 +28,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from lapsim.errors import LapsimError
-from lapsim.record.operator import Operator, SubjectProfile, subject as _subject
+from lapsim.operators.subjects import Operator, SubjectProfile, subject as _subject
 from lapsim.tasks.motion import OracleFailure
 
 

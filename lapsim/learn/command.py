@@ -32,7 +32,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
 import os
 import tempfile
 import time
@@ -42,7 +41,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from lapsim.errors import LapsimError
-from lapsim.io import atomic_write_bytes, check_output_path
+from lapsim.io import atomic_write_bytes, check_output_path, json_ready
 
 __all__ = ["METHODS", "add_learn_arguments", "run_learn", "learn", "load_demoset", "restrict_to_subtask",
            "resolve_subtask", "csv_bytes", "read_csv", "StagedOutputs", "display_scaled"]
@@ -405,26 +404,10 @@ def learn(demos, method: str, out, *, primitives: str | None = None, pca: bool =
         timings["write"] = time.perf_counter() - t0
         timings["total"] = time.perf_counter() - t_start
         rep["timings_s"] = dict(timings)
-        staged.add_bytes(report_path, (json.dumps(_json_clean(rep), indent=2, allow_nan=False) + "\n").encode())
+        staged.add_bytes(report_path, (json.dumps(json_ready(rep), indent=2, allow_nan=False) + "\n").encode())
         staged.commit()
     return rep
 
-
-def _json_clean(obj):
-    if isinstance(obj, dict):
-        return {str(k): _json_clean(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_json_clean(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _json_clean(obj.tolist())
-    if isinstance(obj, (bool, np.bool_)):
-        return bool(obj)
-    if isinstance(obj, (int, np.integer)):
-        return int(obj)
-    if isinstance(obj, (float, np.floating)):
-        v = float(obj)
-        return v if math.isfinite(v) else None
-    return obj
 
 
 # ------------------------------------------------------------------------------------------- per method

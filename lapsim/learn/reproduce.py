@@ -33,7 +33,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from lapsim.errors import LapsimError
-from lapsim.io import atomic_write_bytes
+from lapsim.io import atomic_write_bytes, json_ready
 
 __all__ = ["EXPERIMENTS", "PAPER_GMM", "PAPER_KEYPOINTS", "add_reproduce_arguments", "add_gmm_table_arguments",
            "run_gmm_table", "gmm_table", "format_gmm_table", "add_keypoints_arguments", "run_keypoints",
@@ -98,21 +98,6 @@ def _fmt(ms: dict | None, digits: int = 2) -> str:
     return f"{ms['mean']:.{digits}f}"
 
 
-def _clean(obj):
-    if isinstance(obj, dict):
-        return {str(k): _clean(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_clean(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _clean(obj.tolist())
-    if isinstance(obj, (bool, np.bool_)):
-        return bool(obj)
-    if isinstance(obj, (int, np.integer)):
-        return int(obj)
-    if isinstance(obj, (float, np.floating)):
-        return float(obj) if np.isfinite(obj) else None
-    return obj
-
 
 def _prepare_out(out) -> Path | None:
     if out is None:
@@ -128,7 +113,7 @@ def _prepare_out(out) -> Path | None:
 
 
 def _write_json(path: Path, obj) -> None:
-    atomic_write_bytes(path, (json.dumps(_clean(obj), indent=2, allow_nan=False) + "\n").encode("utf-8"))
+    atomic_write_bytes(path, (json.dumps(json_ready(obj), indent=2, allow_nan=False) + "\n").encode("utf-8"))
 
 
 def _load(path, what: str):

@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from lapsim.demos import Demonstration
-from lapsim.record.operator import Operator, subject
+from lapsim.operators.subjects import Operator, subject
 from lapsim.tasks import get_task
 from lapsim.tasks.motion import OracleFailure
 

@@ -31,7 +31,6 @@ from lapsim import __version__
 from lapsim.demos import (
     MANIFEST_NAME,
     Demonstration,
-    _json_safe,
     _validate_arrays,
     build_manifest,
     demo_to_arrays,
@@ -41,7 +40,7 @@ from lapsim.demos import (
     write_manifest,
 )
 from lapsim.errors import LapsimError
-from lapsim.io import atomic_write_bytes
+from lapsim.io import atomic_write_bytes, json_ready
 
 Producer = Callable[[int, int], Demonstration]
 
@@ -138,9 +137,9 @@ def record_set(producer: Producer, n: int, out_dir: str | os.PathLike, *, task: 
     ident = {
         "task": task, "robot": str(robot), "rate": float(rate), "arms": list(arms),
         "joint_names": list(joint_names), "joint_units": list(joint_units), "subtasks": list(subtasks),
-        "automatable": list(automatable), "subject": _json_safe(subject, "subject"), "seed": int(seed),
+        "automatable": list(automatable), "subject": json_ready(subject, nonfinite="raise", where="subject"), "seed": int(seed),
         "keep_failed": bool(keep_failed), "precision": precision, "producer": _producer_name(producer),
-        "params": _json_safe(dict(params or {}), "params"),
+        "params": json_ready(dict(params or {}), nonfinite="raise", where="params"),
     }
     rec_id = _recording_id(ident)
     # checks the fixed fields (names, units, counts) before anything is written

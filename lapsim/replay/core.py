@@ -55,6 +55,7 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 
 from lapsim.errors import LapsimError, SimulationUnstable
+from lapsim.io import json_ready
 
 __all__ = [
     "CONTROL_RATE", "JointSegment", "CartesianSegment", "Plan", "LoadedModel", "ReplayResult", "ReplaySummary",
@@ -598,21 +599,6 @@ def _num(x):
     return x if math.isfinite(x) else None
 
 
-def _json_safe(obj):
-    if isinstance(obj, Mapping):
-        return {str(k): _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_json_safe(v) for v in obj]
-    if isinstance(obj, (bool, np.bool_)):
-        return bool(obj)
-    if isinstance(obj, (int, np.integer)):
-        return int(obj)
-    if isinstance(obj, (float, np.floating)):
-        return _num(obj)
-    if isinstance(obj, np.ndarray):
-        return _json_safe(obj.tolist())
-    return obj
-
 
 @dataclass
 class ReplayResult:
@@ -656,7 +642,7 @@ class ReplayResult:
                                            "completed", "unstable", "reason", "sim_time", "wall_s",
                                            "control_steps", "events", "tracking", "ik", "limits", "plan",
                                            "initial_state")}
-        return _json_safe(d)
+        return json_ready(d)
 
 
 @dataclass
@@ -686,7 +672,7 @@ class ReplaySummary:
         res = self.results
         tip_rms = [r.tip_rms_mm for r in res if math.isfinite(r.tip_rms_mm)]
         tip_max = [r.tip_max_mm for r in res if math.isfinite(r.tip_max_mm)]
-        return _json_safe({
+        return json_ready({
             "task": self.task, "scene": self.scene, "seed": self.seed, "n": self.n, "successes": self.successes,
             "success_rate": self.success_rate, "n_unstable": sum(r.unstable for r in res),
             "n_incomplete": sum(not r.completed for r in res),

@@ -18,8 +18,8 @@ import numpy as np
 from lapsim import __version__
 from lapsim.demos import Demonstration
 from lapsim.errors import LapsimError
-from lapsim.record.master import MasterConsole, TrainerHandles
-from lapsim.record.operator import Operator
+from lapsim.operators.master import MasterConsole, TrainerHandles
+from lapsim.operators.subjects import Operator
 from lapsim.sim.scene import Scene, load_scene
 
 

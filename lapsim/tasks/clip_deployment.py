@@ -19,7 +19,7 @@ from typing import Iterator
 import mujoco
 import numpy as np
 
-from lapsim.record.operator import Operator
+from lapsim.operators.subjects import Operator
 from lapsim.sim.proxies import ClipProxy, GraspProxy
 from lapsim.sim.scene import Scene
 from lapsim.tasks.base import Command, Subtask, Task

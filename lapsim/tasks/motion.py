@@ -29,7 +29,7 @@ import numpy as np
 from scipy.interpolate import CubicSpline
 
 from lapsim.errors import LapsimError
-from lapsim.record.operator import Operator
+from lapsim.operators.subjects import Operator
 from lapsim.sim.kinematics import ArmIK
 from lapsim.sim.scene import Scene
 from lapsim.tasks.base import Command

@@ -29,7 +29,7 @@ import mujoco
 import numpy as np
 
 from lapsim.errors import LapsimError
-from lapsim.record.operator import Operator
+from lapsim.operators.subjects import Operator
 from lapsim.sim.proxies import GraspProxy
 from lapsim.sim.scene import Scene
 from lapsim.tasks.base import Command, Subtask, Task

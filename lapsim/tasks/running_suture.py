@@ -35,7 +35,7 @@ from typing import Callable, Iterator
 import numpy as np
 
 from lapsim.errors import LapsimError
-from lapsim.record.operator import Operator
+from lapsim.operators.subjects import Operator
 from lapsim.sim.scene import Scene
 from lapsim.sim.task_proxies import NeedlePassDetector
 from lapsim.tasks.base import Command, Subtask, Task

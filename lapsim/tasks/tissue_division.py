@@ -22,7 +22,7 @@ from typing import Iterator, Mapping
 import mujoco
 import numpy as np
 
-from lapsim.record.operator import Operator
+from lapsim.operators.subjects import Operator
 from lapsim.sim.proxies import CutProxy, GraspProxy
 from lapsim.sim.scene import Scene
 from lapsim.tasks.base import Command, Subtask, Task
