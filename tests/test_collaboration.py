@@ -1,4 +1,4 @@
-"""Human-machine collaboration (lapsim.envs.collaboration, lapsim.envs.hmc).
+"""Human-machine collaboration (lapsim.envs.collaboration, lapsim.commands.reproduce.hmc_table).
 
 The wrapper is driven on the pin-transfer scene by a scripted agent whose manual subtask ends with a jaw
 closure; the recognizer is fitted on synthetic observations in which the manual subtask has the jaw open and
@@ -18,9 +18,9 @@ import pytest
 
 from lapsim.envs import LapsimEnv
 from lapsim.envs.collaboration import CollaborationWrapper, build_collaboration, physics_observation
-from lapsim.envs.hmc import PAPER, _DeferredEnd, _summary, format_hmc_table, path_length
+from lapsim.commands.reproduce.hmc_table import PAPER, _DeferredEnd, _summary, format_hmc_table, path_length
 from lapsim.errors import LapsimError
-from lapsim.learn import quaternion as quat
+from lapsim import geometry as quat
 from lapsim.learn.recognition import CompletionRecognizer
 
 RATE = 40.0

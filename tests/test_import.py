@@ -14,7 +14,8 @@ import pytest
 
 from lapsim.demos import load_set
 from lapsim.errors import LapsimError
-from lapsim.record import add_import_arguments, import_csv, run_import
+from lapsim.commands.import_logs import add_import_arguments, run_import
+from lapsim.record import import_csv
 
 SUBTASKS = ["reach", "grab", "carry"]
 T = 60

@@ -14,7 +14,7 @@ import pytest
 
 from lapsim.demos import Demonstration, save_demo, write_manifest
 from lapsim.errors import LapsimError
-from lapsim.learn.command import add_learn_arguments, learn, read_csv, run_learn
+from lapsim.commands.learn import add_learn_arguments, learn, read_csv, run_learn
 
 ARMS = ("left", "right")
 JOINTS = tuple(f"{a}/{j}" for a in ARMS for j in ("pitch", "yaw", "insertion", "roll", "handle"))

@@ -25,7 +25,7 @@ from lapsim.learn.keypoints import (
     state_keypoints,
 )
 from lapsim.learn.kp_metrics import cumulative_rmse, dtw_rmse, resample_linear, trajectory_rmse
-from lapsim.learn.preprocess import interpolate_nans
+from lapsim.preprocess import interpolate_nans
 
 NOISE = 0.003
 D = 6

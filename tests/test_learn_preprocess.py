@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from lapsim.errors import LapsimError
-from lapsim.learn.preprocess import interpolate_nans, nan_gaps
+from lapsim.preprocess import interpolate_nans, nan_gaps
 
 
 def _linear(T=50, D=3):

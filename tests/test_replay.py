@@ -19,9 +19,10 @@ import pytest
 from lapsim.demos import load_set
 from lapsim.errors import LapsimError
 from lapsim.learn.gmr import GMRModel
+from lapsim.commands.replay import add_replay_arguments, run_replay, write_report
 from lapsim.replay import (
-    CartesianSegment, JointSegment, Plan, add_replay_arguments, jitter_seeds, load_models, plan_from_demo,
-    replay, replay_many, run_replay, write_report,
+    CartesianSegment, JointSegment, Plan, jitter_seeds, load_models, plan_from_demo,
+    replay, replay_many,
 )
 from lapsim.tasks import get_task
 

@@ -15,18 +15,17 @@ import pytest
 from lapsim.demos import Demonstration, Event, load_set, save_demo, write_manifest
 from lapsim.errors import LapsimError
 from lapsim.learn._persist import save_model
+from lapsim.commands.review import add_review_arguments, run_review
 from lapsim.review import (
     ReviewRecording,
     SceneLogger,
-    add_review_arguments,
     find_rerun_cli,
     log_episode,
     review,
     rrd_entities,
-    run_review,
     verify_rrd,
 )
-from lapsim.review.command import _ellipsoid
+from lapsim.review.content import _ellipsoid
 from lapsim.review.scene_log import _cylinder_mesh
 from lapsim.sim import load_scene
 

@@ -69,7 +69,7 @@ def _fit(demos, **kw):
 def _quality(model, demos) -> str:
     """Cumulative RMSE of Fig. 4/5 for Gen and the best demonstration, beside the true template's own figure."""
     from lapsim.learn.kp_metrics import cumulative_rmse
-    from lapsim.learn.preprocess import interpolate_nans
+    from lapsim.preprocess import interpolate_nans
 
     xs = [interpolate_nans(x)[0] for x in demos]
     gen = model.generalized_trajectory_

@@ -5,8 +5,8 @@
 - :class:`CompletionRecognizer` -- HMM recognition of subtask completion, online (the HMC paper);
 - :class:`CurveAverager` -- iterative DTW temporal curve averaging with SLERP (the HMC paper);
 - building blocks: :mod:`lapsim.learn.dtw`, :mod:`~lapsim.learn.bandwidth` (Sheather-Jones),
-  :mod:`~lapsim.learn.meanshift` (fixed and variable bandwidth), :mod:`~lapsim.learn.quaternion`,
-  :mod:`~lapsim.learn.preprocess` (NaN repair), metrics.
+  :mod:`~lapsim.learn.meanshift` (fixed and variable bandwidth), :mod:`~lapsim.geometry`,
+  :mod:`~lapsim.preprocess` (NaN repair), metrics.
 
 Names are imported on first use, so ``import lapsim.learn`` stays cheap.
 """
@@ -25,9 +25,9 @@ _EXPORTS = {
     "bw_sj": "lapsim.learn.bandwidth",
     "warping_path": "lapsim.learn.dtw",
     "dtw_cost": "lapsim.learn.dtw",
-    "interpolate_nans": "lapsim.learn.preprocess",
+    "interpolate_nans": "lapsim.preprocess",
     "cumulative_rmse": "lapsim.learn.kp_metrics",
-    "quat_mean": "lapsim.learn.quaternion",
+    "quat_mean": "lapsim.geometry",
     "load_model": "lapsim.learn._persist",
 }
 

@@ -15,7 +15,7 @@ One averaging step with a reference ``r^ref`` (N samples):
    it into every curve (fractional indices; ``h^{-1}`` by linear interpolation of the monotone ``h``).
 4. The average (Eq. 6): positions ``sum_k w_k r^k(u^k(t)) / sum_k w_k`` with ``r^k`` linearly interpolated at
    the fractional ``u^k``; orientations carried to ``u^k`` by SLERP and averaged with Markley's quaternion mean
-   (:func:`lapsim.learn.quaternion.quat_mean_batch`).
+   (:func:`lapsim.geometry.quat_mean_batch`).
 
 The initial reference merges the curves two by two with the same step (the pair's first member as reference,
 weights = the number of curves each partial average stands for, so that the final merge is the plain mean),
@@ -40,7 +40,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from lapsim.errors import LapsimError
-from lapsim.learn import quaternion as quat
+from lapsim import geometry as quat
 from lapsim.learn._persist import load_model, save_model
 from lapsim.learn.dtw import warping_path
 

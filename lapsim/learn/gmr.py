@@ -144,7 +144,7 @@ def _check_inputs(demos, labels, rate, times):
             cols = sorted(set(np.nonzero(bad[s : e + 1].any(axis=0))[0].tolist()))
             raise LapsimError(
                 f"GMR: demonstration {k} has NaN/infinite values in samples {s}..{e} (dimensions {cols}); "
-                "interpolate them first (lapsim.learn.preprocess.interpolate_nans)"
+                "interpolate them first (lapsim.preprocess.interpolate_nans)"
             )
         X.append(a)
     L = []

@@ -2,7 +2,7 @@
 
 Pipeline of :class:`KeypointModel` (stage names are those of ``timings_``, as Table 1):
 
-1. ``preprocessing``: NaN gaps of every demonstration interpolated (:func:`lapsim.learn.preprocess.interpolate_nans`);
+1. ``preprocessing``: NaN gaps of every demonstration interpolated (:func:`lapsim.preprocess.interpolate_nans`);
    every dimension divided by a unit scale (``standardize``, see "Units" below); PCA of the scaled pose: the mean
    of every dimension is subtracted (``X^AD``), the covariance matrix's eigenvectors, sorted by decreasing
    eigenvalue, form the feature vector ``fV`` and the scores are ``Y = X^AD fV`` (Eq. 1). All components are
@@ -119,7 +119,7 @@ from threadpoolctl import threadpool_limits
 from lapsim.errors import LapsimError
 from lapsim.learn._persist import load_model, save_model
 from lapsim.learn.dtw import warping_path
-from lapsim.learn.preprocess import interpolate_nans
+from lapsim.preprocess import interpolate_nans
 
 __all__ = [
     "KeypointModel",

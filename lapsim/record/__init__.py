@@ -5,17 +5,15 @@ The demonstration format itself (typed objects, saving, loading, validation) liv
 the synthetic operators hand the recorder a *producer* ``producer(index, seed) -> Demonstration``.
 """
 
-from lapsim.record.importer import add_import_arguments, angular_velocity, expand_inputs, import_csv, run_import
+from lapsim.record.importer import angular_velocity, expand_inputs, import_csv
 from lapsim.record.recorder import RecordSummary, demo_filename, demo_seed, record_set
 
 __all__ = [
     "RecordSummary",
-    "add_import_arguments",
     "angular_velocity",
     "demo_filename",
     "demo_seed",
     "expand_inputs",
     "import_csv",
     "record_set",
-    "run_import",
 ]

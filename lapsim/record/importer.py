@@ -5,7 +5,7 @@ set), one demonstration per file. A JSON *mapping* (documented in ``demos/README
 columns hold the time, the joints, the tool-tip positions and orientations (quaternions wxyz or xyzw,
 or row-major rotation matrices), the grippers, the optional velocities and master poses of each arm,
 and the subtask labels. Missing samples (empty cells, ``NaN``) are interpolated with
-:func:`lapsim.learn.preprocess.interpolate_nans`, as the key-point paper does, and every repair is
+:func:`lapsim.preprocess.interpolate_nans`, as the key-point paper does, and every repair is
 printed and stored in the demonstration's ``meta['import']['nan_repair']``. Velocities the log does not
 hold are derived by finite differences, and said so.
 
@@ -14,7 +14,6 @@ Everything is read and checked before anything is written; the output folder mus
 
 from __future__ import annotations
 
-import argparse
 import csv
 import glob
 import hashlib
@@ -520,7 +519,7 @@ def _convert(path: Path, m: _Mapping, say: Callable[[str], None]) -> Demonstrati
         field, _, column = names[int(empty[0])].partition("[")
         raise LapsimError(f"{path}: column {column.rstrip(']')!r} ({field}) is empty in every row; "
                           f"there is nothing to interpolate from")
-    from lapsim.learn.preprocess import interpolate_nans
+    from lapsim.preprocess import interpolate_nans
 
     x, report = interpolate_nans(x, name=str(path))
     repairs = []
@@ -696,27 +695,3 @@ def import_csv(csv_path: str | os.PathLike | Sequence[str | os.PathLike], mappin
                 pass
         raise
     return load_set(out)
-
-
-def add_import_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """Arguments of ``lapsim import``."""
-    parser.add_argument("files", nargs="+", metavar="FILE.csv",
-                        help="kinematic log(s), one demonstration each; repeat the argument or give a glob")
-    parser.add_argument("--mapping", required=True, metavar="MAP",
-                        help="JSON mapping of columns to fields (format: demos/README.md)")
-    parser.add_argument("--out", required=True, metavar="DIR", help="new (or empty) folder for the set")
-    parser.add_argument("--rate", type=float, default=None, metavar="HZ",
-                        help="sampling rate, overrides the mapping's (needed when the log has no time column)")
-    parser.add_argument("--quiet", action="store_true", help="do not print the repair report")
-    return parser
-
-
-def run_import(args: argparse.Namespace) -> int:
-    """Run ``lapsim import``; a LapsimError propagates for the command line to print."""
-    say = (lambda _line: None) if args.quiet else print
-    demo_set = import_csv(args.files, args.mapping, args.out, rate=args.rate, say=say)
-    n_rep = sum(f.get("nan_repaired", 0) for f in demo_set.manifest["files"])
-    print(f"imported {len(demo_set)} demonstration(s) of {demo_set.task} ({demo_set.robot}, {demo_set.rate:g} Hz, "
-          f"arms {', '.join(demo_set.arms)}, {len(demo_set.joint_names)} joints) into {args.out}; "
-          f"{n_rep} missing cell(s) interpolated")
-    return 0

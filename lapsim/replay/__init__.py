@@ -9,7 +9,7 @@
   :func:`plan_from_keypoints` (joint or tip space), :func:`plan_from_averages` (averaged Cartesian motions
   per subtask, chained, through IK), :func:`plan_from_demo` (a recorded joint trajectory), :func:`make_plan`
   (any of these), :func:`load_models` (model files);
-* :func:`add_replay_arguments` / :func:`run_replay`: the ``lapsim replay`` command.
+* the ``lapsim replay`` command is :mod:`lapsim.commands.replay`.
 """
 
 from lapsim.replay.core import (
@@ -31,11 +31,9 @@ from lapsim.replay.core import (
     replay_many,
     resolve_task,
 )
-from lapsim.replay.command import add_replay_arguments, format_table, run_replay, write_report, write_rrd
 
 __all__ = [
-    "CartesianSegment", "JointSegment", "LoadedModel", "Plan", "ReplayResult", "ReplaySummary",
-    "add_replay_arguments", "format_table", "jitter_seeds", "load_models", "make_plan", "mean_jaw_profile",
-    "plan_from_averages", "plan_from_demo", "plan_from_gmr", "plan_from_keypoints", "replay", "replay_many",
-    "resolve_task", "run_replay", "write_report", "write_rrd",
+    "CartesianSegment", "JointSegment", "LoadedModel", "Plan", "ReplayResult", "ReplaySummary", "jitter_seeds",
+    "load_models", "make_plan", "mean_jaw_profile", "plan_from_averages", "plan_from_demo", "plan_from_gmr",
+    "plan_from_keypoints", "replay", "replay_many", "resolve_task",
 ]

@@ -7,12 +7,11 @@
 """
 
 from lapsim.review.blueprint import Layout, default_blueprint
-from lapsim.review.command import add_review_arguments, log_demoset, log_model, log_scene, review, run_review
+from lapsim.review.content import log_demoset, log_model, log_scene, review
 from lapsim.review.recording import ReviewRecording, find_rerun_cli, rrd_entities, set_time, verify_rrd
 from lapsim.review.scene_log import SceneLogger, log_episode
 
 __all__ = [
-    "Layout", "ReviewRecording", "SceneLogger", "add_review_arguments", "default_blueprint", "find_rerun_cli",
-    "log_demoset", "log_episode", "log_model", "log_scene", "review", "rrd_entities", "run_review", "set_time",
-    "verify_rrd",
+    "Layout", "ReviewRecording", "SceneLogger", "default_blueprint", "find_rerun_cli", "log_demoset", "log_episode",
+    "log_model", "log_scene", "review", "rrd_entities", "set_time", "verify_rrd",
 ]

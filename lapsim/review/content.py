@@ -1,4 +1,4 @@
-"""``lapsim review PATH --out FILE.rrd``: a Rerun recording of a demonstration set, a learned model or a scene.
+"""What a review recording holds: a demonstration set, a learned model or a scene (``lapsim review``).
 
 PATH is one of
 
@@ -34,7 +34,6 @@ Timelines: ``sim_time`` (the demonstration's or model's time, s) and ``step`` (s
 
 from __future__ import annotations
 
-import argparse
 import math
 import time as _time
 from pathlib import Path
@@ -55,7 +54,7 @@ from lapsim.review.scene_log import (
 )
 
 __all__ = [
-    "MAX_POSE_RATE", "add_review_arguments", "log_demoset", "log_model", "log_scene", "review", "run_review",
+    "MAX_POSE_RATE", "log_demoset", "log_model", "log_scene", "review",
 ]
 
 MAX_POSE_RATE = 30.0  # Hz of sim time: body transforms are logged at most this often
@@ -557,34 +556,3 @@ def review(path: str | Path, out: str | Path, *, camera: bool = False, camera_ev
         rr_file.blueprint = default_blueprint(layout)
     size = Path(out).stat().st_size
     return {"out": str(out), "kind": kind, "bytes": int(size), "seconds": _time.perf_counter() - t0}
-
-
-def add_review_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """The arguments of ``lapsim review`` (the lead adds the subparser; ``run_review`` is its handler)."""
-    parser.add_argument("path", metavar="PATH",
-                        help="a demonstration set folder, a model file (.npz) or a scene name")
-    parser.add_argument("--out", required=True, metavar="FILE.rrd", help="the Rerun recording to write")
-    parser.add_argument("--camera", action="store_true",
-                        help="also log endoscope images (rendered offscreen; slow, off by default)")
-    parser.add_argument("--camera-every", type=int, default=5, metavar="K",
-                        help="with --camera: one image every K logged poses (default 5)")
-    parser.add_argument("--demos", type=int, default=5, metavar="N",
-                        help="review the first N demonstrations of a set (default 5; 0: all)")
-    parser.add_argument("--scene", default=None, metavar="S",
-                        help="the scene to draw (default: the set's recorded scene, or the robot's base scene)")
-    parser.add_argument("--set", dest="demoset", default=None, metavar="DIR",
-                        help="with a model: a demonstration set to overlay (and to run a recognizer on)")
-    parser.add_argument("--no-verify", action="store_true",
-                        help="skip the `rerun rrd verify` check of the written file")
-    return parser
-
-
-def run_review(args: argparse.Namespace) -> int:
-    """Handler of ``lapsim review``: writes the recording, prints where it went; 0 on success."""
-    n = None if args.demos == 0 else args.demos
-    summary = review(args.path, args.out, camera=args.camera, camera_every=args.camera_every, n_demos=n,
-                     scene=args.scene, demoset=args.demoset, verify=not args.no_verify)
-    print(f"{summary['out']}: Rerun recording of the {summary['kind']} {args.path} "
-          f"({summary['bytes'] / 1024:.0f} KiB, {summary['seconds']:.1f} s"
-          f"{', verified' if not args.no_verify else ''}); open it with `rerun {summary['out']}`")
-    return 0

@@ -72,7 +72,7 @@ def _ensure_sets(demos: Path, progress) -> dict[str, Path]:
 def _learn(paths: dict[str, Path], out: Path, figures: Path) -> dict:
     from lapsim.learn.averaging import CurveAverager
     from lapsim.learn.gmr import GMRModel
-    from lapsim.learn.reproduce import format_gmm_table, format_keypoints_table, gmm_table, keypoints_table
+    from lapsim.commands.reproduce.learning import format_gmm_table, format_keypoints_table, gmm_table, keypoints_table
     from lapsim.demos import load_set
 
     models = out / "models"
@@ -107,7 +107,8 @@ def _learn(paths: dict[str, Path], out: Path, figures: Path) -> dict:
 
 
 def _replays(learned: dict, n: int, seed: int, workers: int, out: Path, rrd: bool) -> list[dict]:
-    from lapsim.replay import plan_from_averages, plan_from_gmr, replay, replay_many, write_rrd
+    from lapsim.commands.replay import write_rrd
+    from lapsim.replay import plan_from_averages, plan_from_gmr, replay, replay_many
 
     rows = []
     plans = [(task, "averaged motions (IK)", plan_from_averages(models, ds), ds)
@@ -172,7 +173,7 @@ def run_demo(args: argparse.Namespace) -> int:
     hmc_text = "(skipped: --hmc-runs 0)"
     hmc = None
     if args.hmc_runs > 0:
-        from lapsim.envs.hmc import format_hmc_table, hmc_table
+        from lapsim.commands.reproduce.hmc_table import format_hmc_table, hmc_table
 
         hmc = hmc_table({"pin_transfer": str(paths["pin_transfer"]), "running_suture": str(paths["running_suture"])},
                         max_runs=args.hmc_runs, workers=args.workers, progress=False,

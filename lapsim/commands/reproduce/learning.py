@@ -117,7 +117,7 @@ def _write_json(path: Path, obj) -> None:
 
 
 def _load(path, what: str):
-    from lapsim.learn.command import load_demoset
+    from lapsim.commands.learn import load_demoset
 
     p = Path(path)
     if not p.exists():
@@ -431,7 +431,7 @@ def keypoints_table(sets: Sequence[tuple[str, str | Path, int | None]], *, repea
     Each of ``repeats`` runs draws its demonstrations (a random subset of n when n < M) and seeds, fits the
     pipeline with PCA (Gen-1) and without (Gen-2), and records the per-stage times and the cumulative RMSE
     (positions mm and angles deg, linear time scaling)."""
-    from lapsim.learn.command import keypoint_display
+    from lapsim.commands.learn import keypoint_display
     from lapsim.learn.keypoints import KeypointModel, demo_arrays
     from lapsim.learn.kp_metrics import cumulative_rmse
 

@@ -7,7 +7,7 @@ import pytest
 from scipy.spatial.transform import Rotation, Slerp
 
 from lapsim.errors import LapsimError
-from lapsim.learn import quaternion as Q
+from lapsim import geometry as Q
 
 
 def _random_quats(n, seed):
