@@ -6,7 +6,8 @@
 - :class:`CurveAverager` -- iterative DTW temporal curve averaging with SLERP (the HMC paper);
 - building blocks: :mod:`lapsim.learn.dtw`, :mod:`~lapsim.learn.bandwidth` (Sheather-Jones),
   :mod:`~lapsim.learn.meanshift` (fixed and variable bandwidth), :mod:`~lapsim.geometry`,
-  :mod:`~lapsim.preprocess` (NaN repair), metrics.
+  :mod:`~lapsim.preprocess` (NaN repair), metrics;
+- :func:`load` -- any saved model file, as its fitted estimator.
 
 Names are imported on first use, so ``import lapsim.learn`` stays cheap.
 """
@@ -29,6 +30,7 @@ _EXPORTS = {
     "cumulative_rmse": "lapsim.learn.kp_metrics",
     "quat_mean": "lapsim.geometry",
     "load_model": "lapsim.learn._persist",
+    "load": "lapsim.learn.base",
 }
 
 __all__ = sorted(_EXPORTS)

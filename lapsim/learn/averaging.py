@@ -269,6 +269,8 @@ class CurveAverager:
     (``None`` without a rate), n_curves_, lengths_.
     """
 
+    model_kind = MODEL_KIND
+
     def __init__(self, max_iter: int = 30, tol: float = 1e-6, window: int | None = None, rate: float | None = None,
                  subtask: int | None = None, arm: int | str = 0):
         self.max_iter = max_iter

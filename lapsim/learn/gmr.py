@@ -403,6 +403,8 @@ class GMRModel:
     ``dropped_``.
     """
 
+    model_kind = MODEL_KIND
+
     def __init__(self, primitives: str = "adaptive", n_components: int | None = None, pca: bool = True,
                  variance: float = 0.95, bandwidth: float | None = None, bandwidth_rule: str = "distance",
                  bandwidth_pairs: int | None = None, standardize: bool = True, dtw_window: int | None = None, min_cluster: float = 0.005,

@@ -565,6 +565,8 @@ class KeypointModel(BaseEstimator):
     ``symbols(x)`` (observation symbols of a trajectory), ``to_hmmlearn()``, ``save(path)``, ``load(path)``.
     """
 
+    model_kind = MODEL_KIND
+
     def __init__(self, n_keypoint_clusters: int = 64, n_symbols: int = 256, pca: bool = True,
                  n_components: int | None = None, smoothing: float = 0.975, smoothing_lam: float | None = None,
                  min_dwell: int = 3, nan_method: str = "linear", kmeans_max_iter: int = 100, kmeans_n_init: int = 1,

@@ -387,6 +387,8 @@ class CompletionRecognizer:
     log_likelihood_manual_, log_likelihood_auto_ (hmmlearn's training scores, standardised units).
     """
 
+    model_kind = MODEL_KIND
+
     def __init__(self, n_states_manual: int | None = None, n_states_auto: int | None = None, n_mix: int = 2,
                  delta: float = 1.0, beta: float = 0.9, rate: float | None = None, samples_per_state: float = 10.0,
                  max_states: int = 40, covariance_type: str = "diag", min_covar: float = 1e-3, n_iter: int = 20,
