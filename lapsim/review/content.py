@@ -424,15 +424,13 @@ def _log_recognizer(rec, model, path: Path, ds, layout: Layout) -> None:
 def log_model(rec, path: str | Path, ds=None, scene=None, n_demos: int | None = 5) -> Layout:
     """A learned model file (see the module docstring); ``ds``: a demonstration set to overlay (its first
     ``n_demos``) and to run a recognizer on (all of it); ``scene``: a loaded Scene (default: inferred)."""
-    from lapsim.learn._persist import load_model
+    from lapsim.learn import load
 
     path = Path(path)
-    _, meta, kind = load_model(path)
+    model = load(path)
+    kind = model.model_kind
     layout = Layout(arms=list(ds.arms) if ds is not None else [], title=f"{kind} model {path.name}")
     if kind == "gmr":
-        from lapsim.learn.gmr import GMRModel
-
-        model = GMRModel.load(path)
         arm = _arm_of(model.dim_names_, str(path))
         if scene is None:
             scene = resolve_scene(None, ds, [arm])
@@ -444,9 +442,6 @@ def log_model(rec, path: str | Path, ds=None, scene=None, n_demos: int | None = 
             _static_scene(rec, scene, moved)
         _log_gmr(rec, model, path, scene, layout)
     elif kind == "curve_average":
-        from lapsim.learn.averaging import CurveAverager
-
-        model = CurveAverager.load(path)
         arm = _arm_name(model.arm, ds, scene)
         if scene is None:
             scene = resolve_scene(None, ds, [arm])
@@ -458,9 +453,6 @@ def log_model(rec, path: str | Path, ds=None, scene=None, n_demos: int | None = 
         rec.log("log/events", _rr().TextLog(f"averaged motion {path.name}: {model.n_curves_} curves, "
                                             f"{len(avg)} samples, subtask {model.subtask}", level="INFO"), static=True)
     elif kind == "keypoints":
-        from lapsim.learn.keypoints import KeypointModel
-
-        model = KeypointModel.load(path)
         arm = str(model.arm_) if model.arm_ is not None else "arm0"
         if scene is None:
             scene = resolve_scene(None, ds, [arm])
@@ -478,9 +470,6 @@ def log_model(rec, path: str | Path, ds=None, scene=None, n_demos: int | None = 
             if scene is not None and all(n in scene.actuated_joint_names for n in names):
                 _replay_joint_model(rec, scene, path, "keypoints", names, traj, t, arm, layout)
     elif kind == "completion_recognizer":
-        from lapsim.learn.recognition import CompletionRecognizer
-
-        model = CompletionRecognizer.load(path)
         layout = _prefix_set(rec, ds, scene, layout, n_demos)
         _log_recognizer(rec, model, path, ds, layout)
         if ds is None:
