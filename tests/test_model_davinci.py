@@ -102,44 +102,8 @@ def test_models_folder_override(tmp_path, monkeypatch):
         davinci_spec()
 
 
-def test_names_follow_the_contract(model):
-    expected = {f"{a}/{j}" for a in ARMS for j in JOINTS}
-    joints = {model.joint(i).name for i in range(model.njnt)}
-    actuators = {model.actuator(i).name for i in range(model.nu)}
-    assert joints == expected and actuators == expected
-    for i in range(model.nu):  # each actuator is a position servo on the joint of the same name
-        act = model.actuator(i)
-        assert model.joint(act.trnid[0]).name == act.name
-        assert act.gainprm[0] > 0 and act.biasprm[1] == -act.gainprm[0] and act.biasprm[2] < 0
-        np.testing.assert_allclose(act.ctrlrange, model.joint(act.name).range)
-    for a in ARMS:
-        for s in ("rcm", "shaft", "tip", "grasp"):
-            assert mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, f"{a}/{s}") >= 0
-        for b in ("tool", "jaw"):
-            assert mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, f"{a}/{b}") >= 0
-        # the RCM site sits on a body welded to the world; the jaw is the moving child of the tool
-        rcm_body = model.site(f"{a}/rcm").bodyid[0]
-        assert model.body_weldid[rcm_body] == 0
-        assert model.body(f"{a}/jaw").parentid[0] == model.body(f"{a}/tool").id
-        assert model.joint(f"{a}/jaw").bodyid[0] == model.body(f"{a}/jaw").id
-        assert model.joint(f"{a}/insertion").type[0] == mujoco.mjtJoint.mjJNT_SLIDE
-    assert mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, "endoscope") >= 0
-    assert mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "task") >= 0
-
-
-def test_random_controls_one_second_no_warning_no_nan(model):
-    data = mujoco.MjData(model)
-    rng = np.random.default_rng(7)
-    lo, hi = model.actuator_ctrlrange.T
-    steps = int(round(1.0 / model.opt.timestep))
-    every = int(round(0.1 / model.opt.timestep))
-    for k in range(steps):
-        if k % every == 0:
-            data.ctrl[:] = rng.uniform(lo, hi)
-        mujoco.mj_step(model, data)
-    assert all(int(data.warning[i].number) == 0 for i in range(len(data.warning)))
-    assert np.all(np.isfinite(data.qpos)) and np.all(np.isfinite(data.qvel))
-    assert data.time == pytest.approx(1.0)
+# the naming contract and 1 s of random controls with zero warnings: every registered scene,
+# tests/test_contract_scenes.py
 
 
 def test_remote_centre_holds(model):

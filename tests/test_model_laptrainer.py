@@ -207,23 +207,7 @@ def test_models_folder_override(tmp_path, monkeypatch):
 
 # ------------------------------------------------------------------------------------------- simulation
 
-@pytest.mark.parametrize("tools", [("grasper", "scissors"), ("clip_applier", "grasper")])
-def test_one_second_of_random_controls_is_clean(tools):
-    m = lt.laptrainer_spec(*tools).compile()
-    d = mujoco.MjData(m)
-    rng = np.random.default_rng(20261212)
-    lo, hi = m.actuator_ctrlrange.T
-    steps_per_target = int(round(0.1 / m.opt.timestep))
-    for k in range(int(round(1.0 / m.opt.timestep))):
-        if k % steps_per_target == 0:
-            d.ctrl[:] = rng.uniform(lo, hi)
-        mujoco.mj_step(m, d)
-    assert d.time == pytest.approx(1.0)
-    assert [w.number for w in d.warning] == [0] * len(d.warning)
-    assert np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all()
-    # the joints stay inside their ranges (small contact/limit penetration allowed)
-    assert (d.qpos >= m.jnt_range[:, 0] - 1e-3).all() and (d.qpos <= m.jnt_range[:, 1] + 1e-3).all()
-
+# 1 s of random controls with zero warnings: every registered scene, tests/test_contract_scenes.py
 
 def test_remote_centre_of_motion_holds(model):
     d = mujoco.MjData(model)

@@ -116,34 +116,7 @@ def test_endoscope_renders_a_non_blank_image():
     scene.close()
 
 
-JOINTS = {"laptrainer": ("pitch", "yaw", "insertion", "roll", "handle"),
-          "davinci": ("outer_yaw", "outer_pitch", "insertion", "roll", "wrist_pitch", "wrist_yaw", "jaw")}
-ARMS = {"laptrainer": ("left", "right"), "davinci": ("psm1", "psm2")}
-
-
-@pytest.mark.parametrize("name", scene_names())
-def test_every_scene_steps_one_second_of_random_commands_cleanly(name):
-    """Compiles; the robot's actuated DOF and names; 1 s of seeded random targets inside the ranges
-    with zero MuJoCo warnings and no NaN (Scene.step raises on either); timestep <= 2 ms."""
-    from lapsim.sim.scene import random_targets
-
-    scene = load_scene(name)
-    assert scene.timestep <= 0.002
-    robot = scene.robot
-    assert scene.n_actuated == (10 if robot == "laptrainer" else 14)
-    assert scene.actuated_joint_names == [f"{a}/{j}" for a in ARMS[robot] for j in JOINTS[robot]]
-    for a in ARMS[robot]:
-        for site in ("rcm", "shaft", "tip"):
-            assert mujoco.mj_name2id(scene.model, mujoco.mjtObj.mjOBJ_SITE, f"{a}/{site}") >= 0
-    assert mujoco.mj_name2id(scene.model, mujoco.mjtObj.mjOBJ_CAMERA, "endoscope") >= 0
-    rng = np.random.default_rng(7)
-    for _ in range(10):
-        for arm, q in random_targets(scene, rng).items():
-            scene.set_targets(arm, q)
-        scene.step(int(round(0.1 / scene.timestep)))
-    assert scene.time == pytest.approx(1.0, abs=scene.timestep)
-    assert all(scene.data.warning[i].number == 0 for i in range(len(scene.data.warning)))
-    assert np.isfinite(scene.data.qpos).all() and np.isfinite(scene.data.qvel).all()
+# the naming contract and 1 s of random commands of every registered scene: tests/test_contract_scenes.py
 
 
 def test_tissue_state_reads_the_physics_in_the_task_frame():
