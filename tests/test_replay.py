@@ -19,10 +19,10 @@ import pytest
 from lapsim.demos import load_set
 from lapsim.errors import LapsimError
 from lapsim.learn.gmr import GMRModel
-from lapsim.commands.replay import add_replay_arguments, run_replay, write_report
+from lapsim.commands.replay import add_replay_arguments, run_replay
 from lapsim.replay import (
     CartesianSegment, JointSegment, Plan, jitter_seeds, load_models, plan_from_demo,
-    replay, replay_many,
+    replay, replay_many, write_report,
 )
 from lapsim.tasks import get_task
 

@@ -5,79 +5,16 @@ replay)."""
 from __future__ import annotations
 
 import argparse
-import math
 import os
 from pathlib import Path
-from typing import Any
 
 from lapsim.errors import LapsimError
-from lapsim.replay.core import ReplayResult, ReplaySummary, load_models, make_plan, replay, replay_many, resolve_task
+from lapsim.io import check_output_path
+from lapsim.replay import (
+    ReplayResult, format_table, load_models, make_plan, replay, replay_many, resolve_task, write_report,
+)
 
-
-def _fmt(v, spec: str = ".2f") -> str:
-    if v is None or (isinstance(v, float) and not math.isfinite(v)):
-        return "-"
-    return format(v, spec)
-
-
-def format_table(nominal: ReplayResult | None, summary: ReplaySummary | None) -> str:
-    """A plain-text table: the nominal replay's tracking per arm, then every perturbed run and the rate."""
-    lines = []
-    if nominal is not None:
-        lines.append(f"replay of {nominal.plan.get('description', '')}")
-        lines.append(f"task {nominal.task}, scene {nominal.scene} (robot {nominal.robot})")
-        lines.append("")
-        lines.append(f"nominal scene: {'SUCCESS' if nominal.success else 'FAILED'}"
-                     f"{'' if nominal.success else ' (' + str(nominal.reason) + ')'}; {nominal.sim_time:.1f} s simulated"
-                     f" in {nominal.wall_s:.1f} s; events: "
-                     + (", ".join(f"{e['kind']}@{e['time']:.1f}s" for e in nominal.events) or "none"))
-        head = f"{'arm':8s} {'joint RMS':>10s} {'joint max':>10s} {'slide RMS':>10s} {'slide max':>10s} " \
-               f"{'tip RMS':>8s} {'tip max':>8s} {'jaw RMS':>8s}"
-        lines.append(head)
-        lines.append(f"{'':8s} {'(deg)':>10s} {'(deg)':>10s} {'(mm)':>10s} {'(mm)':>10s} {'(mm)':>8s} {'(mm)':>8s} "
-                     f"{'(deg)':>8s}")
-        for arm, t in nominal.tracking.items():
-            lines.append(f"{arm:8s} {_fmt(t['joint_rms_deg']):>10s} {_fmt(t['joint_max_deg']):>10s} "
-                         f"{_fmt(t['slide_rms_mm']):>10s} {_fmt(t['slide_max_mm']):>10s} {_fmt(t['tip_rms_mm']):>8s} "
-                         f"{_fmt(t['tip_max_mm']):>8s} {_fmt(t['jaw_rms_deg']):>8s}")
-        ik = nominal.ik
-        if ik["n_solves"]:
-            lines.append(f"IK: {ik['n_solves']} poses, {ik['n_failures']} beyond tolerance, largest residual "
-                         f"{_fmt(ik['max_pos_err_mm'], '.3f')} mm / {_fmt(ik['max_rot_err_deg'], '.3f')} deg")
-        if nominal.limits["n_clipped"] or nominal.limits["n_violations"]:
-            lines.append(f"joint ranges: {nominal.limits['n_clipped']} targets clipped, "
-                         f"{nominal.limits['n_violations']} beyond tolerance")
-    if summary is not None and summary.n:
-        lines.append("")
-        lines.append(f"{summary.n} perturbed scenes (seed {summary.seed}):")
-        lines.append(f"{'jitter seed':>12s} {'result':>8s} {'tip RMS mm':>11s} {'tip max mm':>11s}  events / reason")
-        for r in summary.results:
-            ev = ", ".join(f"{e['kind']}@{e['time']:.1f}" for e in r.events) or "no events"
-            tail = ev if r.success else f"{ev}; {r.reason}"
-            lines.append(f"{r.jitter_seed:>12d} {'ok' if r.success else 'FAILED':>8s} {_fmt(r.tip_rms_mm):>11s} "
-                         f"{_fmt(r.tip_max_mm):>11s}  {tail}")
-        lines.append(f"success rate: {summary.successes}/{summary.n} = {100.0 * summary.success_rate:.0f} % "
-                     f"({summary.wall_s:.1f} s)")
-    return "\n".join(lines)
-
-
-def _check_json_output(path: Path) -> None:
-    from lapsim.io import check_output_path
-
-    check_output_path(path, "JSON report")
-
-
-def write_report(path: str | os.PathLike, nominal: ReplayResult | None, summary: ReplaySummary | None,
-                 extra: dict[str, Any] | None = None) -> Path:
-    """The JSON report (atomically written): the nominal result and the perturbed runs' summary."""
-    from lapsim.io import atomic_write_json
-
-    path = Path(path)
-    _check_json_output(path)
-    report = {"schema": "lapsim.replay/1", **(extra or {}),
-              "nominal": None if nominal is None else nominal.to_dict(),
-              "perturbed": None if summary is None else summary.to_dict()}
-    return atomic_write_json(path, report)
+__all__ = ["add_replay_arguments", "run_replay", "write_rrd", "format_table", "write_report"]
 
 
 def write_rrd(path: str | os.PathLike, result: ReplayResult, name: str = "replay") -> Path:
@@ -134,7 +71,7 @@ def run_replay(args: argparse.Namespace) -> int:
     if args.seed < 0:
         raise LapsimError(f"--seed must be >= 0, got {args.seed}")
     if args.out is not None:  # bad output paths fail before any work
-        _check_json_output(Path(args.out))
+        check_output_path(Path(args.out), "JSON report")
     if args.rrd is not None:
         check_output(Path(args.rrd))
     task = resolve_task(args.scene)
