@@ -15,9 +15,23 @@ indices (scipy ``Slerp``), and the quaternion mean of Markley et al. (2007, "Ave
 Guidance, Control and Dynamics 30(4)): the eigenvector of the largest eigenvalue of ``M = sum_k w_k q_k q_k^T``,
 which is the rotation minimising the weighted sum of squared chordal (Frobenius) distances; scipy's
 ``Rotation.mean(weights=)`` is the same estimator.
+
+Frames: :func:`frame_points`, :func:`frame_vectors` and :func:`frame_matrices` express world points, free
+vectors and rotation matrices in a frame given by its world origin and rotation matrix (the task frame of a
+scene, see :meth:`lapsim.sim.scene.Scene.to_task`); :func:`axis_angle_matrix` (Rodrigues),
+:func:`z_rotation_quat`, :func:`orthonormalize` (nearest rotation, SVD) and :func:`from_matrix_diagonal`
+(largest-diagonal conversion of many matrices) complete the set.
+
+The ``mj_*`` kernels compute exactly what MuJoCo's ``mju_quat2Mat``, ``mju_mat2Quat``, ``mju_mulQuat``,
+``mju_negQuat`` and ``mju_rotVecQuat`` compute, bit for bit (the same operations in the order the MuJoCo 4.0
+library evaluates them), in numpy, without importing mujoco. The simulator, the task oracles and the recorder
+use them, so that recorded demonstrations do not change by a bit; they neither validate nor normalise their
+input (like MuJoCo). ``tests/test_geometry.py`` checks them against mujoco itself.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
@@ -44,6 +58,18 @@ __all__ = [
     "slerp_resample",
     "quat_mean",
     "quat_mean_batch",
+    "axis_angle_matrix",
+    "z_rotation_quat",
+    "orthonormalize",
+    "from_matrix_diagonal",
+    "frame_points",
+    "frame_vectors",
+    "frame_matrices",
+    "mj_quat2mat",
+    "mj_mat2quat",
+    "mj_mulquat",
+    "mj_negquat",
+    "mj_rotvecquat",
 ]
 
 IDENTITY = np.array([1.0, 0.0, 0.0, 0.0])
@@ -300,3 +326,203 @@ def quat_mean_batch(q, weights=None, reference=None) -> np.ndarray:
     mean = np.where(s[:, None] < 0.0, -mean, mean)
     return mean / np.linalg.norm(mean, axis=-1, keepdims=True)
 
+
+
+# --------------------------------------------------------------------------------------------------
+# rotation utilities
+
+def axis_angle_matrix(axis, angle: float) -> np.ndarray:
+    """Rotation matrix (3, 3) about ``axis`` (normalised here) by ``angle`` rad (Rodrigues' formula)."""
+    a = np.asarray(axis, dtype=float)
+    a = a / np.linalg.norm(a)
+    K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
+
+
+def z_rotation_quat(angle: float) -> np.ndarray:
+    """Unit quaternion (4,) of a rotation by ``angle`` rad about the z axis (a yaw)."""
+    return np.array([math.cos(angle / 2), 0.0, 0.0, math.sin(angle / 2)])
+
+
+def orthonormalize(m) -> np.ndarray:
+    """The rotation matrices (..., 3, 3) nearest (Frobenius) to ``m``: ``U V^T`` of the SVD ``m = U S V^T``."""
+    U, _, Vt = np.linalg.svd(np.asarray(m, dtype=np.float64))
+    return U @ Vt
+
+
+def from_matrix_diagonal(m) -> np.ndarray:
+    """Unit quaternions (N, 4) of rotation matrices (N, 3, 3) by the largest-diagonal method (the trace or
+    the largest diagonal entry picks the component computed from a square root), normalised; the sign is
+    whatever that component's positive root gives (not canonical). Used by the log importer."""
+    R = np.asarray(m, dtype=np.float64)
+    q = np.empty(R.shape[:-2] + (4,))
+    tr = np.trace(R, axis1=-2, axis2=-1)
+    diag = np.stack([tr, R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]], axis=-1)
+    k = np.argmax(diag, axis=-1)
+    for n in range(R.shape[0]):
+        r = R[n]
+        if k[n] == 0:
+            s = 2.0 * math.sqrt(max(1.0 + tr[n], 0.0))
+            q[n] = (0.25 * s, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s)
+        elif k[n] == 1:
+            s = 2.0 * math.sqrt(max(1.0 + r[0, 0] - r[1, 1] - r[2, 2], 0.0))
+            q[n] = ((r[2, 1] - r[1, 2]) / s, 0.25 * s, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s)
+        elif k[n] == 2:
+            s = 2.0 * math.sqrt(max(1.0 + r[1, 1] - r[0, 0] - r[2, 2], 0.0))
+            q[n] = ((r[0, 2] - r[2, 0]) / s, (r[0, 1] + r[1, 0]) / s, 0.25 * s, (r[1, 2] + r[2, 1]) / s)
+        else:
+            s = 2.0 * math.sqrt(max(1.0 + r[2, 2] - r[0, 0] - r[1, 1], 0.0))
+            q[n] = ((r[1, 0] - r[0, 1]) / s, (r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, 0.25 * s)
+    q /= np.linalg.norm(q, axis=-1, keepdims=True)
+    return q
+
+
+# --------------------------------------------------------------------------------------------------
+# frames: world -> a frame given by its world origin (3,) and rotation matrix (3, 3)
+
+def frame_points(origin, rot, points) -> np.ndarray:
+    """World points (3,) or (N, 3) expressed in the frame (``R^T (p - o)``)."""
+    p = np.asarray(points, dtype=float)
+    R = np.asarray(rot, dtype=float)
+    if p.ndim == 1:
+        return R.T @ (p - origin)
+    return (p - origin) @ R
+
+
+def frame_vectors(rot, vectors) -> np.ndarray:
+    """World free vectors (3,) or (N, 3) (directions, velocities) expressed in the frame (``R^T v``)."""
+    v = np.asarray(vectors, dtype=float)
+    R = np.asarray(rot, dtype=float)
+    if v.ndim == 1:
+        return R.T @ v
+    return v @ R
+
+
+def frame_matrices(rot, mats) -> np.ndarray:
+    """World rotation matrices (3, 3) or (N, 3, 3) expressed in the frame (``R^T M``)."""
+    return np.asarray(rot, dtype=float).T @ np.asarray(mats, dtype=float)
+
+
+# --------------------------------------------------------------------------------------------------
+# MuJoCo's own arithmetic, in numpy (see the module docstring); (4,)/(3, 3) inputs take a float fast path
+
+_MJ_MINVAL = 1e-15  # mjMINVAL
+
+
+def mj_quat2mat(q) -> np.ndarray:
+    """``mujoco.mju_quat2Mat``: rotation matrix (..., 3, 3) of quaternions (..., 4), not normalised first."""
+    q = np.asarray(q, dtype=np.float64)
+    if q.shape == (4,):
+        w, x, y, z = q.tolist()
+        if w == 1 and x == 0 and y == 0 and z == 0:
+            return np.eye(3)
+        ww, xx, yy, zz = w * w, x * x, y * y, z * z
+        return np.array([[(ww - yy) + (xx - zz), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                         [2 * (x * y + w * z), (ww + yy) - (xx + zz), 2 * (y * z - w * x)],
+                         [2 * (x * z - w * y), 2 * (y * z + w * x), (ww - yy) - (xx - zz)]])
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    ww, xx, yy, zz = w * w, x * x, y * y, z * z
+    out = np.stack([(ww - yy) + (xx - zz), 2 * (x * y - w * z), 2 * (x * z + w * y),
+                    2 * (x * y + w * z), (ww + yy) - (xx + zz), 2 * (y * z - w * x),
+                    2 * (x * z - w * y), 2 * (y * z + w * x), (ww - yy) - (xx - zz)], axis=-1)
+    ident = (w == 1) & (x == 0) & (y == 0) & (z == 0)
+    out = np.where(ident[..., None], np.eye(3).reshape(9), out)
+    return out.reshape(q.shape[:-1] + (3, 3))
+
+
+def _mj_mat2quat_one(m: list) -> list:
+    if not all(map(math.isfinite, m)) or (m[0] + m[4] + m[8] <= 0 and min(
+            abs(1 + m[0] - m[4] - m[8]), abs(1 - m[0] + m[4] - m[8]), abs(1 - m[0] - m[4] + m[8])) == 0):
+        with np.errstate(all="ignore"):  # C arithmetic on the odd input: NaN/inf, no exception
+            return [float(c) for c in _mj_mat2quat_c(np.array(m, dtype=np.float64))]
+    m0, m1, m2, m3, m4, m5, m6, m7, m8 = m
+    if m0 + m4 + m8 > 0:
+        a = 0.5 * math.sqrt(1 + m0 + m4 + m8)
+        q = [a, 0.25 * (m7 - m5) / a, 0.25 * (m2 - m6) / a, 0.25 * (m3 - m1) / a]
+    elif m0 > m4 and m0 > m8:
+        a = 0.5 * math.sqrt(1 + m0 - m4 - m8)
+        q = [0.25 * (m7 - m5) / a, a, 0.25 * (m1 + m3) / a, 0.25 * (m2 + m6) / a]
+    elif m4 > m8:
+        a = 0.5 * math.sqrt(1 - m0 + m4 - m8)
+        q = [0.25 * (m2 - m6) / a, 0.25 * (m1 + m3) / a, a, 0.25 * (m5 + m7) / a]
+    else:
+        a = 0.5 * math.sqrt(1 - m0 - m4 + m8)
+        q = [0.25 * (m3 - m1) / a, 0.25 * (m2 + m6) / a, 0.25 * (m5 + m7) / a, a]
+    norm = math.sqrt((q[0] * q[0] + q[1] * q[1]) + (q[2] * q[2] + q[3] * q[3]))
+    if norm < _MJ_MINVAL:
+        return [1.0, 0.0, 0.0, 0.0]
+    if abs(norm - 1) > _MJ_MINVAL:
+        inv = 1 / norm
+        q = [c * inv for c in q]
+    return q
+
+
+def _mj_mat2quat_c(m: np.ndarray) -> list:
+    """:func:`_mj_mat2quat_one` in numpy scalars (IEEE division by zero and sqrt of negatives)."""
+    m0, m1, m2, m3, m4, m5, m6, m7, m8 = m
+    if m0 + m4 + m8 > 0:
+        a = 0.5 * np.sqrt(1 + m0 + m4 + m8)
+        q = [a, 0.25 * (m7 - m5) / a, 0.25 * (m2 - m6) / a, 0.25 * (m3 - m1) / a]
+    elif m0 > m4 and m0 > m8:
+        a = 0.5 * np.sqrt(1 + m0 - m4 - m8)
+        q = [0.25 * (m7 - m5) / a, a, 0.25 * (m1 + m3) / a, 0.25 * (m2 + m6) / a]
+    elif m4 > m8:
+        a = 0.5 * np.sqrt(1 - m0 + m4 - m8)
+        q = [0.25 * (m2 - m6) / a, 0.25 * (m1 + m3) / a, a, 0.25 * (m5 + m7) / a]
+    else:
+        a = 0.5 * np.sqrt(1 - m0 - m4 + m8)
+        q = [0.25 * (m3 - m1) / a, 0.25 * (m2 + m6) / a, 0.25 * (m5 + m7) / a, a]
+    norm = np.sqrt((q[0] * q[0] + q[1] * q[1]) + (q[2] * q[2] + q[3] * q[3]))
+    if norm < _MJ_MINVAL:
+        return [1.0, 0.0, 0.0, 0.0]
+    if abs(norm - 1) > _MJ_MINVAL:
+        inv = 1 / norm
+        q = [c * inv for c in q]
+    return q
+
+
+def mj_mat2quat(m) -> np.ndarray:
+    """``mujoco.mju_mat2Quat``: unit quaternions (..., 4) of rotation matrices (..., 3, 3) (or (..., 9))."""
+    arr = np.asarray(m, dtype=np.float64)
+    lead = arr.shape[:-2] if arr.shape[-2:] == (3, 3) else arr.shape[:-1]
+    flat = arr.reshape(-1, 9)
+    out = np.array([_mj_mat2quat_one(r) for r in flat.tolist()]).reshape(lead + (4,))
+    return out
+
+
+def mj_mulquat(a, b) -> np.ndarray:
+    """``mujoco.mju_mulQuat``: the Hamilton product ``a * b`` (..., 4)."""
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    if a.shape == (4,) and b.shape == (4,):
+        a0, a1, a2, a3 = a.tolist()
+        b0, b1, b2, b3 = b.tolist()
+        return np.array([(a0 * b0 - a1 * b1) + (-(a2 * b2) - a3 * b3),
+                         (a0 * b1 + a1 * b0) + (a2 * b3 - a3 * b2),
+                         (a0 * b2 - a1 * b3) + (a2 * b0 + a3 * b1),
+                         (a0 * b3 + a1 * b2) + (-(a2 * b1) + a3 * b0)])
+    a0, a1, a2, a3 = np.moveaxis(a, -1, 0)
+    b0, b1, b2, b3 = np.moveaxis(b, -1, 0)
+    return np.stack([(a0 * b0 - a1 * b1) + (-(a2 * b2) - a3 * b3),
+                     (a0 * b1 + a1 * b0) + (a2 * b3 - a3 * b2),
+                     (a0 * b2 - a1 * b3) + (a2 * b0 + a3 * b1),
+                     (a0 * b3 + a1 * b2) + (-(a2 * b1) + a3 * b0)], axis=-1)
+
+
+def mj_negquat(q) -> np.ndarray:
+    """``mujoco.mju_negQuat``: the conjugate ``(w, -x, -y, -z)``."""
+    return conjugate(q)
+
+
+def mj_rotvecquat(q, v) -> np.ndarray:
+    """``mujoco.mju_rotVecQuat``: the vector ``v`` (3,) rotated by the quaternion ``q`` (4,)."""
+    w, x, y, z = np.asarray(q, dtype=np.float64).tolist()
+    v0, v1, v2 = np.asarray(v, dtype=np.float64).tolist()
+    if v0 == 0 and v1 == 0 and v2 == 0:
+        return np.zeros(3)
+    if w == 1 and x == 0 and y == 0 and z == 0:
+        return np.array([v0, v1, v2])
+    t0 = w * v0 + y * v2 - z * v1
+    t1 = w * v1 + z * v0 - x * v2
+    t2 = w * v2 + x * v1 - y * v0
+    return np.array([v0 + 2 * (y * t2 - z * t1), v1 + 2 * (z * t0 - x * t2), v2 + 2 * (x * t1 - y * t0)])

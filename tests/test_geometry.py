@@ -112,3 +112,104 @@ def test_quat_mean_of_symmetric_pair_is_refused():
 def test_bad_quaternions_raise(bad):
     with pytest.raises(LapsimError):
         Q.normalize(bad)
+
+
+# ------------------------------------------------------------------ rotation and frame utilities, MuJoCo kernels
+
+def test_axis_angle_matrix_and_z_rotation_match_scipy():
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        axis, angle = rng.normal(size=3), rng.uniform(-4, 4)
+        ref = Rotation.from_rotvec(axis / np.linalg.norm(axis) * angle).as_matrix()
+        assert np.allclose(Q.axis_angle_matrix(axis, angle), ref, atol=1e-12)
+        ref_q = Rotation.from_rotvec([0, 0, angle]).as_quat(scalar_first=True)
+        q = Q.z_rotation_quat(angle)
+        assert np.allclose(q, ref_q, atol=1e-12) or np.allclose(q, -ref_q, atol=1e-12)
+
+
+def test_orthonormalize_and_diagonal_conversion():
+    q = _random_quats(200, 11)
+    R = Rotation.from_quat(q, scalar_first=True).as_matrix()
+    noisy = R + 1e-4 * np.random.default_rng(1).normal(size=R.shape)
+    ortho = Q.orthonormalize(noisy)
+    assert np.allclose(np.einsum("kji,kjl->kil", ortho, ortho), np.eye(3), atol=1e-12)
+    assert np.allclose(ortho, R, atol=1e-3)
+    # brute force: the nearest rotation is never farther than the true one
+    assert np.all(np.linalg.norm(ortho - noisy, axis=(1, 2)) <= np.linalg.norm(R - noisy, axis=(1, 2)) + 1e-12)
+    back = Q.from_matrix_diagonal(R)
+    assert np.allclose(np.abs(np.sum(back * q, axis=1)), 1.0, atol=1e-12)
+
+
+def test_frame_helpers_invert_the_frame_pose():
+    rng = np.random.default_rng(5)
+    origin = rng.normal(size=3)
+    rot = Rotation.from_quat(_random_quats(1, 2)[0], scalar_first=True)
+    local = rng.normal(size=(20, 3))
+    world = rot.apply(local) + origin
+    R = rot.as_matrix()
+    assert np.allclose(Q.frame_points(origin, R, world), local, atol=1e-12)
+    assert np.allclose(Q.frame_points(origin, R, world[0]), local[0], atol=1e-12)
+    assert np.allclose(Q.frame_vectors(R, rot.apply(local)), local, atol=1e-12)
+    assert np.allclose(Q.frame_vectors(R, rot.apply(local[3])), local[3], atol=1e-12)
+    M = Rotation.random(4, random_state=4).as_matrix()
+    assert np.allclose(Q.frame_matrices(R, M), (rot.inv() * Rotation.from_matrix(M)).as_matrix(), atol=1e-12)
+
+
+def _mj_inputs(n, seed):
+    rng = np.random.default_rng(seed)
+    q = rng.normal(size=(n, 4))
+    q[::3] /= np.linalg.norm(q[::3], axis=1, keepdims=True)
+    q[::7, 1] = 0.0
+    q[::11] = [1.0, 0.0, 0.0, 0.0]
+    return rng, q
+
+
+def test_mujoco_kernels_are_bit_identical_to_mujoco():
+    mujoco = pytest.importorskip("mujoco")
+    rng, qs = _mj_inputs(3000, 8)
+    mats, prods = [], []
+    for q in qs:
+        m = np.empty(9)
+        mujoco.mju_quat2Mat(m, q)
+        assert np.array_equal(Q.mj_quat2mat(q), m.reshape(3, 3))
+        mats.append(m)
+        for R in (m, Rotation.random(random_state=int(rng.integers(1 << 30))).as_matrix().reshape(9), rng.normal(size=9)):
+            out = np.empty(4)
+            mujoco.mju_mat2Quat(out, R)
+            assert np.array_equal(Q.mj_mat2quat(R.reshape(3, 3)), out, equal_nan=True)
+        b = rng.normal(size=4)
+        out = np.empty(4)
+        mujoco.mju_mulQuat(out, q, b)
+        assert np.array_equal(Q.mj_mulquat(q, b), out)
+        prods.append((b, out))
+        v = rng.normal(size=3)
+        out = np.empty(3)
+        mujoco.mju_rotVecQuat(out, v, q)
+        assert np.array_equal(Q.mj_rotvecquat(q, v), out)
+        out = np.empty(4)
+        mujoco.mju_negQuat(out, q)
+        assert np.array_equal(Q.mj_negquat(q), out)
+    # the batched forms agree with the scalar ones
+    assert np.array_equal(Q.mj_quat2mat(qs).reshape(-1, 9), np.array(mats))
+    assert np.array_equal(Q.mj_mulquat(qs, np.array([b for b, _ in prods])), np.array([p for _, p in prods]))
+    assert np.array_equal(Q.mj_mat2quat(np.array(mats).reshape(-1, 3, 3)),
+                          np.array([Q.mj_mat2quat(m) for m in mats]))
+    # degenerate input behaves like C (no exception): zero and non-finite matrices
+    for m in (np.zeros(9), np.full(9, np.nan), np.array([np.inf, 0, 0, 0, 0, 0, 0, 0, 0.0])):
+        out = np.empty(4)
+        mujoco.mju_mat2Quat(out, m)
+        assert np.array_equal(Q.mj_mat2quat(m), out, equal_nan=True)
+
+
+def test_mujoco_kernels_agree_with_scipy():
+    q = _random_quats(100, 9)
+    ref = Rotation.from_quat(q, scalar_first=True)
+    assert np.allclose(Q.mj_quat2mat(q), ref.as_matrix(), atol=1e-12)
+    back = Q.mj_mat2quat(ref.as_matrix())
+    assert np.allclose(np.abs(np.sum(back * q, axis=1)), 1.0, atol=1e-12)
+    p = _random_quats(100, 10)
+    prod = (ref * Rotation.from_quat(p, scalar_first=True)).as_quat(scalar_first=True)
+    got = Q.mj_mulquat(q, p)
+    assert np.allclose(np.abs(np.sum(got * prod, axis=1)), 1.0, atol=1e-12)
+    v = np.random.default_rng(0).normal(size=3)
+    assert np.allclose(Q.mj_rotvecquat(q[0], v), ref[0].apply(v), atol=1e-12)

@@ -140,3 +140,60 @@ def test_tissue_state_reads_the_physics_in_the_task_frame():
     scene.data.eq_active[eq] = 0
     state = scene.tissue_state()["duct"]
     assert state["divided"] and state["cut_links"] == [3]
+
+
+def _mj_pose_in_task(scene, pos, quat):
+    """MuJoCo's own answer: neg(task pose) * (pos, quat)."""
+    d, t = scene.data, scene.task_site
+    qt = np.empty(4)
+    mujoco.mju_mat2Quat(qt, d.site_xmat[t])
+    npos, nquat = np.empty(3), np.empty(4)
+    mujoco.mju_negPose(npos, nquat, d.site_xpos[t], qt)
+    p, q = np.empty(3), np.empty(4)
+    mujoco.mju_mulPose(p, q, npos, nquat, np.asarray(pos, float), np.asarray(quat, float))
+    return p, q
+
+
+def _same_rotation(q1, q2, tol=1e-9):
+    return min(np.abs(q1 - q2).max(), np.abs(q1 + q2).max()) < tol
+
+
+@pytest.mark.parametrize("name", ["laptrainer_tissue_division", "davinci_pin_transfer"])
+def test_task_frame_methods_match_mujoco(name):
+    scene = load_scene(name)
+    # turn and move the task site so that the frame is not the world's
+    t = scene.task_site
+    scene.model.site_quat[t] = np.array([0.9, 0.2, -0.3, 0.25]) / np.linalg.norm([0.9, 0.2, -0.3, 0.25])
+    scene.model.site_pos[t] += np.array([0.01, -0.02, 0.005])
+    scene.model.site_sameframe[t] = 0  # else MuJoCo copies the body frame
+    mujoco.mj_forward(scene.model, scene.data)
+    d = scene.data
+    origin, rot = scene.task_frame()
+    assert np.allclose(rot, d.site_xmat[t].reshape(3, 3)) and not np.allclose(rot, np.eye(3), atol=0.1)
+    bodies = [mujoco.mj_id2name(scene.model, mujoco.mjtObj.mjOBJ_BODY, b) for b in range(1, scene.model.nbody)]
+    for b, body in enumerate(bodies, start=1):
+        ref_p, ref_q = _mj_pose_in_task(scene, d.xpos[b], d.xquat[b])
+        p, q = scene.body_pose(body)
+        assert np.allclose(p, ref_p, atol=1e-12) and _same_rotation(q, ref_q), body
+        p2, q2 = scene.to_task(d.xpos[b], d.xquat[b])
+        assert np.allclose(p2, p, atol=1e-12) and _same_rotation(q2, ref_q)
+        pw, qw = scene.body_pose(body, frame="world")
+        assert np.array_equal(pw, d.xpos[b]) and np.array_equal(qw, d.xquat[b])
+        pm, R = scene.body_pose(body, matrix=True)
+        assert np.allclose(R, rot.T @ d.xmat[b].reshape(3, 3), atol=1e-12)
+    # arrays of points and of quaternions, free vectors
+    pts, pq = scene.to_task(d.xpos[1:], d.xquat[1:])
+    for k in range(len(bodies)):
+        ref_p, ref_q = _mj_pose_in_task(scene, d.xpos[k + 1], d.xquat[k + 1])
+        assert np.allclose(pts[k], ref_p, atol=1e-12) and _same_rotation(pq[k], ref_q)
+    v = np.array([0.3, -0.1, 0.7])
+    assert np.allclose(scene.to_task_vec(v), scene.to_task(origin + v), atol=1e-12)
+    assert np.allclose(scene.to_task_vec(np.stack([v, 2 * v])), [scene.to_task_vec(v), scene.to_task_vec(2 * v)])
+    # a site fixed in the task frame reads its own local pose (the tip pose uses the same frame)
+    tip, _ = scene.tip_pose(scene.arms[0])
+    assert np.allclose(scene.to_task(d.site_xpos[mujoco.mj_name2id(scene.model, mujoco.mjtObj.mjOBJ_SITE,
+                                                                   f"{scene.arms[0]}/tip")]), tip, atol=1e-12)
+    with pytest.raises(LapsimError, match="no body"):
+        scene.body_pose("no_such_body")
+    with pytest.raises(LapsimError, match="frame"):
+        scene.body_pose(bodies[0], frame="tip")

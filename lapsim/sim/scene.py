@@ -16,6 +16,7 @@ from typing import Iterable, Mapping, Sequence
 import mujoco
 import numpy as np
 
+from lapsim import geometry
 from lapsim.errors import LapsimError, SimulationUnstable
 from lapsim.sim import scenes as _scenes
 from lapsim.sim.scenespec import Event, SceneSpec
@@ -243,6 +244,68 @@ class Scene:
         if not (np.isfinite(self.data.qpos).all() and np.isfinite(self.data.qvel).all()):
             raise SimulationUnstable(f"scene {self.name!r} went unstable at t = {self.time:.4f} s: NaN in the state",
                                      scene=self.name, time=self.time, reason="nan")
+
+    # ----------------------------------------------------------------- frames
+    # The task frame is the site ``task`` (SceneSpec.task_frame) as the current state places it
+    # (``data.site_xpos`` / ``data.site_xmat``: after mj_forward or a step). A scene without that site
+    # has the world as its task frame, and the conversions below return copies of their input.
+    def task_frame(self) -> tuple[np.ndarray, np.ndarray]:
+        """World origin (3,) and rotation matrix (3, 3) of the task frame (zeros and the identity when the
+        scene has no task site)."""
+        if self.task_site is None:
+            return np.zeros(3), np.eye(3)
+        d = self.data
+        return d.site_xpos[self.task_site].copy(), d.site_xmat[self.task_site].reshape(3, 3).copy()
+
+    def to_task(self, pos, quat=None):
+        """World -> task frame.
+
+        ``pos``: a point (3,) or points (N, 3) in the world frame (m). Returns the points in the task frame,
+        same shape; with ``quat`` (world orientations (4,) or (N, 4), w, x, y, z) returns ``(pos, quat)``,
+        the orientations as unit quaternions relative to the task frame. For free vectors (directions,
+        velocities, Jacobian rows) use :meth:`to_task_vec`; for rotation matrices :meth:`to_task_mat`.
+        """
+        p = np.asarray(pos, dtype=float)
+        if self.task_site is None:
+            p = p.copy()
+        else:
+            d = self.data
+            p = geometry.frame_points(d.site_xpos[self.task_site], d.site_xmat[self.task_site].reshape(3, 3), p)
+        if quat is None:
+            return p
+        return p, geometry.mj_mat2quat(self.to_task_mat(geometry.mj_quat2mat(quat)))
+
+    def to_task_vec(self, vec) -> np.ndarray:
+        """World free vectors (3,) or (N, 3) (directions, velocities: rotated, not shifted) in the task frame."""
+        v = np.asarray(vec, dtype=float)
+        if self.task_site is None:
+            return v.copy()
+        return geometry.frame_vectors(self.data.site_xmat[self.task_site].reshape(3, 3), v)
+
+    def to_task_mat(self, mat) -> np.ndarray:
+        """``R_task^T M``: world rotation matrices (3, 3) or (N, 3, 3) relative to the task frame; also any
+        (3, n) block of world columns, e.g. the position rows of a Jacobian."""
+        m = np.asarray(mat, dtype=float)
+        if self.task_site is None:
+            return m.copy()
+        return geometry.frame_matrices(self.data.site_xmat[self.task_site].reshape(3, 3), m)
+
+    def body_pose(self, name: str, frame: str | None = "task", *, matrix: bool = False
+                  ) -> tuple[np.ndarray, np.ndarray]:
+        """Position (3,) and unit quaternion (w, x, y, z) of body ``name`` from the current state, in the
+        task frame (``frame="task"``, the default) or the world frame (``"world"`` or ``None``: MuJoCo's
+        ``xpos``/``xquat``). ``matrix=True`` gives the rotation matrix (3, 3) instead of the quaternion."""
+        b = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, name)
+        if b < 0:
+            raise LapsimError(f"scene {self.name!r}: no body {name!r}")
+        if frame not in ("task", "world", None):
+            raise LapsimError(f"scene {self.name!r}: body_pose frame must be 'task' or 'world', got {frame!r}")
+        d = self.data
+        R = d.xmat[b].reshape(3, 3)
+        if frame == "task" and self.task_site is not None:
+            pos, R = self.to_task(d.xpos[b]), self.to_task_mat(R)
+            return pos, (R if matrix else geometry.mj_mat2quat(R))
+        return d.xpos[b].copy(), (R.copy() if matrix else d.xquat[b].copy())
 
     # ----------------------------------------------------------------- kinematics
     def tip_pose(self, arm: str, frame: str | None = "task") -> tuple[np.ndarray, np.ndarray]:
