@@ -179,7 +179,7 @@ def test_builder_fits_one_recognizer_and_motion_per_pair():
     m = build_collaboration(ds)
     assert m.pairs == [(0, 1), (2, 3)]
     assert m.arm_map == ["psm2", "psm2"]  # the arm that moves in the automated subtasks
-    assert len(m.recognizers) == 2 and all(r.n_features_ == 14 for r in m.recognizers)
+    assert len(m.recognizers) == 2 and all(r.n_features_in_ == 14 for r in m.recognizers)
     np.testing.assert_allclose(m.motions[0].normalized_[-1, :3], [0.02, 0.0, 0.0], atol=1e-3)
     np.testing.assert_allclose(m.motions[1].normalized_[-1, :3], [0.0, -0.03, 0.01], atol=1e-3)
     np.testing.assert_allclose(m.motions[0].normalized_[0], [0, 0, 0, 1, 0, 0, 0], atol=1e-12)

@@ -26,7 +26,7 @@ def models(tmp_path_factory):
     out = tmp_path_factory.mktemp("tissue_demos")
     record_task("tissue_division", 5, out, subject_name="S1", seed=0, workers=2, progress=False)
     ds = load_set(out)
-    return {arm: GMRModel().fit(ds, arm=arm, space="joint") for arm in ds.arms}
+    return {arm: GMRModel().fit_demoset(ds, arm=arm, space="joint") for arm in ds.arms}
 
 
 class _ConstantModel:

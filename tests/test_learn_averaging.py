@@ -132,15 +132,15 @@ def test_demo_set_adapter():
         demos.append(SimpleNamespace(label=np.r_[np.zeros(5, int), np.ones(n, int)], tip_pos=pos, tip_quat=q,
                                      arms=("left",)))
     demoset = SimpleNamespace(demos=demos, rate=40.0)
-    model = CurveAverager(subtask=1).fit(demoset)
+    model = CurveAverager(subtask=1).fit_demoset(demoset)
     assert np.allclose(model.average_, CurveAverager().fit(curves).average_)
-    assert np.allclose(CurveAverager(subtask=1, arm="left").fit(demoset).average_, model.average_)
+    assert np.allclose(CurveAverager(subtask=1, arm="left").fit_demoset(demoset).average_, model.average_)
     with pytest.raises(LapsimError, match="unknown arm"):
-        CurveAverager(subtask=1, arm="right").fit(demoset)
+        CurveAverager(subtask=1, arm="right").fit_demoset(demoset)
     with pytest.raises(LapsimError, match="subtask 2 is missing"):
-        CurveAverager(subtask=2).fit(demoset)
+        CurveAverager(subtask=2).fit_demoset(demoset)
     with pytest.raises(LapsimError, match="needs subtask"):
-        CurveAverager().fit(demoset)
+        CurveAverager().fit_demoset(demoset)
 
 
 def test_normalize_by_initial_pose_positions_only():

@@ -326,14 +326,14 @@ def test_demoset_adapter():
 
     ds = _Set()
     ds.demos = [demo(x, lab) for x, lab in zip(demos, labels)]
-    mj = GMRModel().fit(ds, arm="R", space="joint")
+    mj = GMRModel().fit_demoset(ds, arm="R", space="joint")
     assert mj.dim_names_ == ["R/pitch", "R/yaw", "R/insertion"]
     assert mj.dim_units_ == ["rad", "rad", "m"]
     ma = GMRModel().fit([2.0 * d for d in demos], labels, times=[d.t for d in ds.demos])
     np.testing.assert_allclose(mj.predict()[0], ma.predict()[0], atol=1e-9)
-    mt = GMRModel().fit(ds, arm="L", space="tip")
+    mt = GMRModel().fit_demoset(ds, arm="L", space="tip")
     assert mt.dim_units_ == ["m", "m", "m"]
     with pytest.raises(LapsimError):
-        GMRModel().fit(ds, arm="X")
+        GMRModel().fit_demoset(ds, arm="X")
     with pytest.raises(LapsimError):
-        GMRModel().fit(ds, arm="L", space="cartesian")
+        GMRModel().fit_demoset(ds, arm="L", space="cartesian")

@@ -11,19 +11,10 @@ from scipy.spatial.transform import Rotation
 
 from lapsim.errors import LapsimError
 from lapsim.learn._persist import save_model
-from lapsim.learn.keypoints import (
-    STAGES,
-    KeypointModel,
-    _smoothing_spline,
-    bakis_baum_welch,
-    bakis_forward,
-    bakis_init,
-    bakis_viterbi,
-    csaps_lam,
-    demo_arrays,
-    label_keypoints,
-    state_keypoints,
-)
+from lapsim.learn.adapters import demoset_arrays
+from lapsim.learn.bakis import bakis_baum_welch, bakis_forward, bakis_init, bakis_viterbi
+from lapsim.learn.keypoints import STAGES, KeypointModel, label_keypoints, state_keypoints
+from lapsim.learn.smoothing import csaps_lam, smoothing_spline
 from lapsim.learn.kp_metrics import cumulative_rmse, dtw_rmse, resample_linear, trajectory_rmse
 from lapsim.preprocess import interpolate_nans
 
@@ -308,13 +299,13 @@ def test_heavily_smoothed_spline_is_the_weighted_least_squares_line():
     y = (2.0 * x + 1.0 + rng.normal(0, 3, x.size))[:, None]
     w = rng.uniform(0.2, 3.0, x.size)
     t = np.linspace(0, 100, 11)
-    fit = _smoothing_spline(x, y, w, 1e8, t)[:, 0]
+    fit = smoothing_spline(x, y, w, 1e8, t)[:, 0]
     coef = np.polyfit(x, y[:, 0], 1, w=np.sqrt(w))
     np.testing.assert_allclose(fit, np.polyval(coef, t), atol=1e-2)
     # no smoothing: the spline passes through the (distinct) data sites
     xs = np.arange(10.0)
     ys = np.sin(xs)[:, None]
-    np.testing.assert_allclose(_smoothing_spline(xs, ys, np.ones(10), 0.0, xs)[:, 0], ys[:, 0], atol=1e-8)
+    np.testing.assert_allclose(smoothing_spline(xs, ys, np.ones(10), 0.0, xs)[:, 0], ys[:, 0], atol=1e-8)
 
 
 def test_trajectory_rmse_and_linear_resampling():
@@ -340,7 +331,7 @@ def _fake_set():
         tip_quat = np.tile(np.array([1.0, 0, 0, 0]), (T, 2, 1))
         tip_quat[:, 1] = quat
         qpos = np.stack([t, 2 * t, 3 * t], 1)
-        d = types.SimpleNamespace(t=t, tip_pos=tip_pos, tip_quat=tip_quat, qpos=qpos, name="d")
+        d = types.SimpleNamespace(t=t, tip_pos=tip_pos, tip_quat=tip_quat, qpos=qpos, name="d", label=np.zeros(T, int))
         d.joints = lambda arm, names=None: qpos[:, [i for i, n in enumerate(names) if n.split("/")[0] == arm]]
         return d
 
@@ -349,8 +340,10 @@ def _fake_set():
 
 
 def test_demo_set_tip_space_is_position_and_rotation_vector_from_the_first_sample():
-    arrays, info = demo_arrays(_fake_set(), arm="R", space="tip")
-    assert info["rate"] == 10.0 and info["feature_names"][3:] == ["R.rx", "R.ry", "R.rz"]
+    data = demoset_arrays(_fake_set(), arm="R", space="tip", orientation=True)
+    arrays = data.arrays
+    assert data.rate == 10.0 and data.names == ["R/tip_x", "R/tip_y", "R/tip_z", "R/tip_rx", "R/tip_ry", "R/tip_rz"]
+    assert data.units == ["m", "m", "m", "rad", "rad", "rad"]
     t0, t1 = np.arange(30) / 10.0, np.arange(25) / 10.0
     np.testing.assert_allclose(arrays[0][:, 0], t0)
     np.testing.assert_allclose(arrays[0][:, 5], 0.1 * t0, atol=1e-12)  # relative to its own first sample
@@ -359,10 +352,12 @@ def test_demo_set_tip_space_is_position_and_rotation_vector_from_the_first_sampl
 
 
 def test_demo_set_joint_space_and_unknown_arm():
-    arrays, info = demo_arrays(_fake_set(), arm="R", space="joint")
-    assert arrays[0].shape == (30, 2) and info["feature_names"] == ["R/b", "R/c"]
+    data = demoset_arrays(_fake_set(), arm="R", space="joint")
+    assert data.arrays[0].shape == (30, 2) and data.names == ["R/b", "R/c"]
     with pytest.raises(LapsimError, match="unknown arm"):
-        demo_arrays(_fake_set(), arm="X")
+        demoset_arrays(_fake_set(), arm="X")
+    with pytest.raises(LapsimError, match="pass arm="):
+        demoset_arrays(_fake_set())
 
 
 # --- bad input ---------------------------------------------------------------------------------------------
@@ -402,7 +397,7 @@ def test_all_nan_column_is_refused():
     [
         ({"n_keypoint_clusters": 1}, "n_keypoint_clusters"),
         ({"n_symbols": 1000}, "1000 clusters asked for"),
-        ({"smoothing": 1.5}, "smoothing factor"),
+        ({"smoothing": 1.5}, r"parameter smoothing must be a number in \(0, 1\]"),
         ({"hmm_backend": "torch"}, "hmm_backend"),
         ({"dtw_window": 2.0}, "dtw_window"),
         ({"rate": -1.0}, "rate"),
@@ -450,11 +445,12 @@ def test_fit_on_a_demo_set_uses_its_rate_and_tip_pose():
         tip_pos = np.zeros((len(x), 1, 3))
         tip_pos[:, 0] = x[:, :3]
         quat = Rotation.from_rotvec(x[:, 3:]).as_quat(scalar_first=True)
-        demos.append(types.SimpleNamespace(tip_pos=tip_pos, tip_quat=quat[:, None, :], name=f"d{len(demos)}"))
+        demos.append(types.SimpleNamespace(tip_pos=tip_pos, tip_quat=quat[:, None, :], name=f"d{len(demos)}",
+                                           t=np.arange(len(x)) / 25.0, label=np.zeros(len(x), int)))
     ds = types.SimpleNamespace(rate=25.0, arms=("L",), joint_names=(), demos=demos)
-    m = KeypointModel(n_keypoint_clusters=10, n_symbols=20, random_state=0).fit(ds)
+    m = KeypointModel(n_keypoint_clusters=10, n_symbols=20, random_state=0).fit_demoset(ds)
     assert m.rate_ == 25.0 and m.smoothing_rate_ == 25.0 and m.arm_ == "L" and m.space_ == "tip"
-    assert m.feature_names_ == ["L.x", "L.y", "L.z", "L.rx", "L.ry", "L.rz"]
+    assert m.feature_names_ == ["L/tip_x", "L/tip_y", "L/tip_z", "L/tip_rx", "L/tip_ry", "L/tip_rz"]
     assert m.generalized_trajectory_.shape == (int(round(np.mean([len(d.tip_pos) for d in demos]))), 6)
     np.testing.assert_allclose(m.reference_quat_, demos[0].tip_quat[0, 0])
     pos, quat = m.generalized_pose()
@@ -467,7 +463,7 @@ def test_fit_on_a_demo_set_uses_its_rate_and_tip_pose():
         assert angle[0] < 4 * NOISE * np.sqrt(3)
     np.testing.assert_allclose(np.linalg.norm(quat, axis=1), 1.0, atol=1e-12)
     with pytest.raises(LapsimError, match="rate=10.0 Hz but the demonstration set says 25.0 Hz"):
-        KeypointModel(n_keypoint_clusters=10, n_symbols=20, rate=10.0).fit(ds)
+        KeypointModel(n_keypoint_clusters=10, n_symbols=20, rate=10.0).fit_demoset(ds)
 
 
 def test_pca_with_fewer_components_rotates_onto_the_leading_axes(demos):

@@ -11,14 +11,9 @@ import pytest
 from hmmlearn.hmm import GMMHMM
 
 from lapsim.errors import LapsimError
-from lapsim.learn.recognition import (
-    CompletionRecognizer,
-    evaluate_recognition,
-    exit_probability,
-    leave_one_out,
-    observations_from_demo,
-    segment_pairs,
-)
+from lapsim.learn.adapters import observations_from_demo, segment_pairs
+from lapsim.learn.recognition import CompletionRecognizer, exit_probability
+from lapsim.learn.recognition_eval import evaluate_recognition, leave_one_out
 
 RATE = 20.0
 D = 14
@@ -56,7 +51,7 @@ def fitted():
 
 def _hmmlearn_copy(rec):
     h = GMMHMM(n_components=rec.n_states_, n_mix=rec.n_mix, covariance_type=rec.covariance_type)
-    h.n_features = rec.n_features_
+    h.n_features = rec.n_features_in_
     h.startprob_, h.transmat_ = rec.startprob_, rec.transmat_
     h.means_, h.covars_, h.weights_ = rec.means_, rec.covars_, rec.weights_
     return h
@@ -226,8 +221,8 @@ def test_demo_set_adapter():
     assert s == 0
     for d, m, a in zip(demos, manual, automated):
         assert np.array_equal(m, d.obs[: d.n[0]]) and np.array_equal(a, d.obs[d.n[0]: d.n[0] + d.n[1]])
-    rec = CompletionRecognizer(n_states_manual=3, n_states_auto=3, n_iter=3).fit(demoset)
-    assert rec.rate_ == RATE and rec.n_features_ == 14
+    rec = CompletionRecognizer(n_states_manual=3, n_states_auto=3, n_iter=3).fit_demoset(demoset)
+    assert rec.rate_ == RATE and rec.n_features_in_ == 14
     named = SimpleNamespace(**vars(demos[0]), arms=("left", "right"))
     assert np.array_equal(observations_from_demo(named, arms=["right"]), demos[0].obs[:, 7:])
     with pytest.raises(LapsimError, match="unknown arm"):
@@ -320,7 +315,7 @@ def test_em_that_empties_a_mixture_component_keeps_the_last_good_parameters():
     from pathlib import Path
 
     from lapsim.demos import load_set
-    from lapsim.learn.recognition import segment_pairs
+    from lapsim.learn.adapters import segment_pairs
 
     ds = load_set(Path(__file__).resolve().parents[1] / "demos" / "running_suture")
     manual, auto, _ = segment_pairs(ds, 4)

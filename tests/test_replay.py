@@ -42,7 +42,7 @@ def gmr_files(td_set, tmp_path_factory):
     d = tmp_path_factory.mktemp("replay_models")
     paths = []
     for arm in td_set.arms:
-        paths.append(GMRModel().fit(td_set, arm=arm, space="joint").save(d / f"gmr_{arm}.npz"))
+        paths.append(GMRModel().fit_demoset(td_set, arm=arm, space="joint").save(d / f"gmr_{arm}.npz"))
     return [str(p) for p in paths]
 
 
@@ -309,7 +309,7 @@ def test_averaged_motions_chain_through_ik_on_the_trainer(td_set):
     from lapsim.learn.averaging import CurveAverager
     from lapsim.replay import plan_from_averages
 
-    models = [CurveAverager(subtask=k, arm=arm).fit(td_set) for k in range(len(td_set.subtasks)) for arm in td_set.arms]
+    models = [CurveAverager(subtask=k, arm=arm).fit_demoset(td_set) for k in range(len(td_set.subtasks)) for arm in td_set.arms]
     plan = plan_from_averages(models, td_set)
     assert [s.label for s in plan.segments] == list(range(len(td_set.subtasks)))
     assert plan.robot == "laptrainer" and plan.task == "tissue_division"

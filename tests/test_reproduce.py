@@ -121,12 +121,14 @@ def test_gmm_table_invariants_and_subsets(gmm):
 
 def test_gmm_in_sample_rms_by_hand(sets):
     """One subset's adaptive figure against Eq. 14 written out on a fresh fit of the same demonstrations."""
-    from lapsim.learn.gmr import GMRModel, demoset_arrays
+    from lapsim.learn.adapters import demoset_arrays
+    from lapsim.learn.gmr import GMRModel
 
     res = R.gmm_table([("main", sets[0])], n_subsets=1, leave_out=2, seed=11)
     entry = res["sets"][0]["per_subset"][0]
     ds = load_set(sets[0])
-    X, L, T, names, units = demoset_arrays(ds, arm="right", space="joint")
+    d = demoset_arrays(ds, arm="right", space="joint")
+    X, L, T, names, units = d.arrays, d.labels, d.times, d.names, d.units
     idx = entry["train"]
     model = GMRModel(random_state=11).fit([X[i] for i in idx], [L[i] for i in idx], times=[T[i] for i in idx],
                                           names=names, units=units)

@@ -270,7 +270,7 @@ def test_model_recordings(demo_set, tmp_path):
     from lapsim.learn.recognition import CompletionRecognizer
 
     ds = load_set(demo_set)
-    gmr = GMRModel(primitives="kmeans", n_components=3).fit(ds, arm="right", space="tip")
+    gmr = GMRModel(primitives="kmeans", n_components=3).fit_demoset(ds, arm="right", space="tip")
     gmr.save(tmp_path / "gmr_tip.npz")
     out = tmp_path / "gmr_tip.rrd"
     review(tmp_path / "gmr_tip.npz", out, demoset=demo_set, verify=True)
@@ -281,7 +281,7 @@ def test_model_recordings(demo_set, tmp_path):
         assert ents[f"/plots/tip/right/gmr/{band}"]["Scalars:scalars"] == n_t
     assert ents["/plots/tip/right/demo_0"]["Scalars:scalars"] == 50  # the demonstrations overlaid
 
-    joint = GMRModel(primitives="kmeans", n_components=3).fit(ds, arm="left", space="joint")
+    joint = GMRModel(primitives="kmeans", n_components=3).fit_demoset(ds, arm="left", space="joint")
     joint.save(tmp_path / "gmr_joint.npz")
     out = tmp_path / "gmr_joint.rrd"
     review(tmp_path / "gmr_joint.npz", out, verify=True)
@@ -291,7 +291,7 @@ def test_model_recordings(demo_set, tmp_path):
     assert ents["/plots/tip/left/gmr"]["Scalars:scalars"] == len(joint.t_)  # the mean's tool tip (kinematics)
     assert not any(e.startswith("/world/replay/gmr/right") for e in ents)  # only the model's arm moves
 
-    avg = CurveAverager(subtask=1, arm="left").fit(ds)
+    avg = CurveAverager(subtask=1, arm="left").fit_demoset(ds)
     avg.save(tmp_path / "avg.npz")
     out = tmp_path / "avg.rrd"
     review(tmp_path / "avg.npz", out, verify=True)
@@ -299,7 +299,7 @@ def test_model_recordings(demo_set, tmp_path):
     assert ents["/plots/tip/left/average"]["Scalars:scalars"] == avg.length_
     assert ents["/world/task/average/left"]["LineStrips3D:strips"] == 1
 
-    kp = KeypointModel(n_keypoint_clusters=8, n_symbols=16, arm="right", space="joint").fit(ds)
+    kp = KeypointModel(n_keypoint_clusters=8, n_symbols=16, arm="right", space="joint").fit_demoset(ds)
     kp.save(tmp_path / "kp.npz")
     out = tmp_path / "kp.rrd"
     review(tmp_path / "kp.npz", out, verify=True)
@@ -309,7 +309,7 @@ def test_model_recordings(demo_set, tmp_path):
     assert ents["/world/replay/keypoints/right\\/tool"]["Transform3D:translation"] == n_kp
     assert ents["/world/task/keypoints/right"]["LineStrips3D:strips"] == 1
 
-    rec = CompletionRecognizer().fit(ds)
+    rec = CompletionRecognizer().fit_demoset(ds)
     rec.save(tmp_path / "rec.npz")
     out = tmp_path / "rec.rrd"
     review(tmp_path / "rec.npz", out, demoset=demo_set, verify=True)

@@ -49,7 +49,7 @@ def _naive_prefix_score(rec, X, stride: int) -> float:
     from hmmlearn.hmm import GMMHMM
 
     h = GMMHMM(n_components=rec.n_states_, n_mix=rec.n_mix, covariance_type=rec.covariance_type)
-    h.n_features = rec.n_features_
+    h.n_features = rec.n_features_in_
     h.startprob_, h.transmat_ = rec.startprob_, rec.transmat_
     h.means_, h.covars_, h.weights_ = rec.means_, rec.covars_, rec.weights_
     ts = range(0, len(X), stride)

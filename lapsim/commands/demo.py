@@ -88,7 +88,7 @@ def _learn(paths: dict[str, Path], out: Path, figures: Path) -> dict:
         ds = load_set(paths[name])
         gmr_models[name] = []
         for arm in ds.arms:
-            m = GMRModel(random_state=0).fit(ds, arm=arm, space="joint")
+            m = GMRModel(random_state=0).fit_demoset(ds, arm=arm, space="joint")
             m.save(models / f"gmr_{name}_{arm}.npz")
             gmr_models[name].append(m)
     res["gmr_models"] = gmr_models
@@ -100,7 +100,7 @@ def _learn(paths: dict[str, Path], out: Path, figures: Path) -> dict:
     averages = {}
     for task, set_name in REPLAY_SETS.items():
         ds = load_set(paths[set_name])
-        averages[task] = (ds, [CurveAverager(subtask=k, arm=arm).fit(ds)
+        averages[task] = (ds, [CurveAverager(subtask=k, arm=arm).fit_demoset(ds)
                                for k in range(len(ds.subtasks)) for arm in ds.arms])
     res["averages"] = averages
     return res

@@ -285,13 +285,13 @@ def restrict_to_subtask(ds, k: int):
 
 def gmr_inputs(ds, arms: Sequence[str], space: str):
     """Arrays, labels, times, column names and units of ``arms`` (columns side by side) for GMR."""
-    from lapsim.learn.gmr import demoset_arrays
+    from lapsim.learn.adapters import demoset_arrays
 
     parts = [demoset_arrays(ds, arm=a, space=space) for a in arms]
-    arrays = [np.concatenate([p[0][m] for p in parts], axis=1) for m in range(len(ds))]
-    names = [n for p in parts for n in p[3]]
-    units = [u for p in parts for u in p[4]]
-    return arrays, parts[0][1], parts[0][2], names, units
+    arrays = [np.concatenate([p.arrays[m] for p in parts], axis=1) for m in range(len(ds))]
+    names = [n for p in parts for n in p.names]
+    units = [u for p in parts for u in p.units]
+    return arrays, parts[0].labels, parts[0].times, names, units
 
 
 def display_scaled(x: np.ndarray, units: Sequence[str]) -> np.ndarray:
@@ -464,24 +464,20 @@ def keypoint_display(arrays: Sequence[np.ndarray], space: str, units: Sequence[s
 
 
 def _learn_keypoints(ds, k, *, arm, space, primitives, pca, seed, timings, want_figures):
-    from lapsim.learn.keypoints import KeypointModel, demo_arrays
+    from lapsim.learn.adapters import demoset_arrays
+    from lapsim.learn.keypoints import KeypointModel
     from lapsim.learn.kp_metrics import cumulative_rmse
 
-    space = space or "tip"
+    space = space or "tip"  # the key-point paper's space (gmr's default is the joints)
     if k is not None:
         ds = restrict_to_subtask(ds, k)
     arm = arm or ds.arms[0]
     t0 = time.perf_counter()
-    model = KeypointModel(pca=pca, arm=arm, space=space, random_state=int(seed)).fit(ds)
+    model = KeypointModel(pca=pca, arm=arm, space=space, random_state=int(seed)).fit_demoset(ds)
     timings["fit"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    arrays, info = demo_arrays(ds, arm=arm, space=space)
-    if space == "joint":
-        units = [u for n, u in zip(ds.joint_names, ds.joint_units) if n.split("/", 1)[0] == arm]
-        names = list(info["feature_names"])
-    else:
-        units = ["m", "m", "m", "rad", "rad", "rad"]
-        names = [f"{arm}/tip_{c}" for c in ("x", "y", "z", "rx", "ry", "rz")]
+    data = demoset_arrays(ds, arm=arm, space=space, orientation=space == "tip")
+    arrays, names, units = data.arrays, data.names, data.units
     gen = np.asarray(model.generalized_trajectory_)
     cum = cumulative_rmse(display_scaled(gen, units), keypoint_display(arrays, space, units), align="linear")
     timings["score"] = time.perf_counter() - t0
@@ -525,7 +521,8 @@ def _first_automatable(ds) -> int:
 
 
 def _learn_average(ds, k, *, arm, space, primitives, pca, seed, timings, want_figures):
-    from lapsim.learn.averaging import CurveAverager, curves_from_demos
+    from lapsim.learn.adapters import curves_from_demos
+    from lapsim.learn.averaging import CurveAverager
     from lapsim.learn.kp_metrics import cumulative_rmse
 
     k = _first_automatable(ds) if k is None else k
@@ -558,7 +555,9 @@ def _learn_average(ds, k, *, arm, space, primitives, pca, seed, timings, want_fi
 
 
 def _learn_recognizer(ds, k, *, arm, space, primitives, pca, seed, timings, want_figures):
-    from lapsim.learn.recognition import CompletionRecognizer, evaluate_recognition, segment_pairs
+    from lapsim.learn.adapters import segment_pairs
+    from lapsim.learn.recognition import CompletionRecognizer
+    from lapsim.learn.recognition_eval import evaluate_recognition
 
     auto = list(ds.automatable)
     if not any(not auto[s] and auto[s + 1] for s in range(len(auto) - 1)):
@@ -570,7 +569,7 @@ def _learn_recognizer(ds, k, *, arm, space, primitives, pca, seed, timings, want
                           "automatable one (manifest field 'automatable')")
     arms = [arm] if arm is not None else None
     t0 = time.perf_counter()
-    model = CompletionRecognizer(subtask=k, arms=arms, random_state=int(seed)).fit(ds)
+    model = CompletionRecognizer(subtask=k, arms=arms, random_state=int(seed)).fit_demoset(ds)
     timings["fit"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     manual, automated, s = segment_pairs(ds, k, arms)

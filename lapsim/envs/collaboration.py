@@ -39,8 +39,9 @@ import numpy as np
 
 from lapsim.envs.policies import _unwrapped
 from lapsim.errors import LapsimError
-from lapsim.learn.averaging import CurveAverager, curves_from_demos, execute_relative
-from lapsim.learn.recognition import CompletionRecognizer, segment_pairs
+from lapsim.learn.adapters import curves_from_demos, segment_pairs
+from lapsim.learn.averaging import CurveAverager, execute_relative
+from lapsim.learn.recognition import CompletionRecognizer
 from lapsim.tasks.base import tip_velocity
 
 MODES = ("manual", "automatic")
@@ -147,8 +148,8 @@ class CollaborationWrapper(gymnasium.Wrapper):
             self.rates.append(rr)
             oa = obs_arms if obs_arms is not None else (r.arms if getattr(r, "arms", None) else base.arms)
             oa = [base.arms[a] if isinstance(a, (int, np.integer)) else a for a in oa]
-            if 7 * len(oa) != int(r.n_features_):
-                raise LapsimError(f"CollaborationWrapper: recognizer {k} takes {r.n_features_}-D observations, the arms "
+            if 7 * len(oa) != int(r.n_features_in_):
+                raise LapsimError(f"CollaborationWrapper: recognizer {k} takes {r.n_features_in_}-D observations, the arms "
                                   f"{', '.join(oa)} give {7 * len(oa)}")
             self.obs_arms.append(tuple(oa))
         self.settle = float(settle)

@@ -1,47 +1,18 @@
-"""Iterative DTW temporal curve averaging (Wang & Gasser 1997), as used for the automated motions of
-*Human-Machine Collaborative Surgery Using Learned Models* (paper 002, section V-B, Eq. 4-6).
-
-Each demonstration ``r^k`` is a curve of ``T_k`` samples: a 3-D position, optionally followed by a unit
-quaternion ``(w, x, y, z)`` (shape (T_k, 7)) -- or positions only (T_k, 3).
-
-One averaging step with a reference ``r^ref`` (N samples):
-
-1. DTW of the *positions only* of every ``r^k`` to those of ``r^ref`` (as the paper does; squared Euclidean
-   cost, :func:`lapsim.learn.dtw.warping_path`). The warping function ``h^k(i)``, ``i = 0..N-1``, is the mean
-   index of ``r^k`` matched to reference sample ``i``: monotone, ``h^k(0) = 0``, ``h^k(N-1) = T_k - 1``.
-2. The average timeline ``h(i) = sum_k w_k h^k(i) / sum_k w_k`` (Eq. 5; ``w_k = 1`` for the data). It runs from
-   0 to ``mean_k T_k - 1``: the average has ``tau = round(mean_k T_k)`` samples, the mean length of the inputs.
-3. The average time axis ``t = linspace(0, h(N-1), tau)``; the shift functions ``u^k(t) = h^k(h^{-1}(t))`` map
-   it into every curve (fractional indices; ``h^{-1}`` by linear interpolation of the monotone ``h``).
-4. The average (Eq. 6): positions ``sum_k w_k r^k(u^k(t)) / sum_k w_k`` with ``r^k`` linearly interpolated at
-   the fractional ``u^k``; orientations carried to ``u^k`` by SLERP and averaged with Markley's quaternion mean
-   (:func:`lapsim.geometry.quat_mean_batch`).
-
-The initial reference merges the curves two by two with the same step (the pair's first member as reference,
-weights = the number of curves each partial average stands for, so that the final merge is the plain mean),
-round after round until one curve is left. The step is then repeated with the current average as reference
-until the root-mean-square change of the average positions between two iterations is below ``tol`` (in the
-positions' unit, m), or the average repeats the one of two iterations before (a 2-cycle between two discrete
-DTW alignments; the last average is kept), or ``max_iter`` steps. Since the alignment uses the positions
-only, the iterations run on the positions and the orientations are carried once, with the final shift
-functions -- the same average as carrying them at every iteration.
-
-The average is finally normalised by its initial pose (``T_1 = 0, R_1 = Id``) in the convention that Eq. 4
-executes: ``T_t <- T_t - T_1`` (a displacement in the task frame) and ``R_t <- R_t R_1^{-1}`` (a rotation change
-applied on the left, in the task frame), so that ``T_t + T_1^in`` and ``R_t R_1^in`` replay the demonstrated
-displacement and rotation change from the take-over pose ``[T_1^in, R_1^in]``; see :func:`execute_relative`.
+"""Iterative DTW temporal curve averaging (Wang & Gasser 1997) of position + quaternion curves, and the
+execution of the average from a take-over pose (paper 002, section V-B, Eq. 4-6): :class:`CurveAverager`,
+:func:`execute_relative`. The steps, the initial reference and the stopping rules: ``docs/learn/averaging.md``.
 """
 
 from __future__ import annotations
 
-from pathlib import Path
-from typing import Any, Sequence
+from typing import Sequence
 
 import numpy as np
 
 from lapsim.errors import LapsimError
 from lapsim import geometry as quat
-from lapsim.learn._persist import load_model, save_model
+from lapsim.learn.adapters import curves_from_demos
+from lapsim.learn.base import Estimator, arm, integer, real
 from lapsim.learn.dtw import warping_path
 
 __all__ = [
@@ -51,7 +22,6 @@ __all__ = [
     "warping_function",
     "normalize_by_initial_pose",
     "execute_relative",
-    "curves_from_demos",
 ]
 
 MODEL_KIND = "curve_average"
@@ -213,41 +183,8 @@ def execute_relative(normalized, T_in, R_in=None, R_ta=None, T_ta=None) -> np.nd
     return np.concatenate([pos, quat.make_continuous(q)], axis=1)
 
 
-# -------------------------------------------------------------------------------------------- demo adapter
-def _segment(label: np.ndarray, subtask: int, where: str) -> slice:
-    idx = np.flatnonzero(np.asarray(label) == subtask)
-    if idx.size == 0:
-        raise LapsimError(f"{where}: subtask {subtask} is missing (no sample has label {subtask})")
-    if idx[-1] - idx[0] + 1 != idx.size:
-        raise LapsimError(f"{where}: subtask {subtask} is not one contiguous segment of labels")
-    return slice(int(idx[0]), int(idx[-1]) + 1)
-
-
-def curves_from_demos(demoset, subtask: int, arm: int | str = 0) -> list[np.ndarray]:
-    """The (T_k, 7) position + quaternion curves of ``arm`` (index or name) over ``subtask`` in every
-    demonstration of a :class:`lapsim.demos.DemoSet` (tool-tip positions and wxyz orientations in the task
-    frame, as the set stores them)."""
-    demos = list(getattr(demoset, "demos", []))
-    if not demos:
-        raise LapsimError("demonstration set: no demonstrations")
-    out = []
-    for k, d in enumerate(demos):
-        pos = np.asarray(d.tip_pos)
-        a = arm
-        if isinstance(arm, str):
-            names = tuple(getattr(d, "arms", ()))
-            if arm not in names:
-                raise LapsimError(f"demonstration {k}: unknown arm {arm!r} (arms: {', '.join(names) or 'unnamed'})")
-            a = names.index(arm)
-        if pos.ndim != 3 or not 0 <= a < pos.shape[1]:
-            raise LapsimError(f"demonstration {k}: field 'tip_pos' has shape {pos.shape}; arm {arm} does not exist")
-        sl = _segment(d.label, subtask, f"demonstration {k}")
-        out.append(np.concatenate([pos[sl, a], np.asarray(d.tip_quat)[sl, a]], axis=1))
-    return out
-
-
 # ------------------------------------------------------------------------------------------------ estimator
-class CurveAverager:
+class CurveAverager(Estimator):
     """Iterative DTW temporal curve averaging (Wang & Gasser 1997; paper 002 Eq. 5-6).
 
     Parameters
@@ -255,9 +192,9 @@ class CurveAverager:
     max_iter : most averaging iterations after the initial pairwise-merge reference.
     tol : convergence when the RMS change of the average positions between iterations is <= tol (m).
     window : optional DTW band (samples), see :func:`lapsim.learn.dtw.warping_path`.
-    rate : sampling rate (Hz) of the curves; only used for the time column ``t_`` (taken from a demonstration
-        set when fitting one).
-    subtask, arm : which subtask and arm to average when ``fit`` receives a demonstration set.
+    rate : sampling rate (Hz) of the curves; only used for the time column ``t_`` (``fit_demoset``: the set's
+        rate when None).
+    subtask, arm : which subtask and arm (name, index, or None: the only arm) ``fit_demoset`` averages.
 
     Fitted attributes
     -----------------
@@ -266,13 +203,20 @@ class CurveAverager:
     average), n_iter_, converged_, limit_cycle_ (True when the iteration stopped on a 2-cycle: discrete DTW
     can alternate between two alignments of equal cost; the last average is kept), history_ (RMS change per
     iteration), length_ (= tau), t_ (tau,) seconds
-    (``None`` without a rate), n_curves_, lengths_.
+    (``None`` without a rate), n_curves_, lengths_, n_features_in_ (7 or 3).
     """
 
     model_kind = MODEL_KIND
+    _parameters = {
+        "max_iter": integer(1), "tol": real(0.0), "window": integer(1, none=True),
+        "rate": real(0.0, lo_open=True, none=True), "subtask": integer(0, none=True), "arm": arm(none=True),
+    }
+    _fitted_arrays = {"average": "average_", "normalized": "normalized_", "reference_init": "reference_init_"}
+    _fitted_meta = {"n_iter": "n_iter_", "converged": "converged_", "limit_cycle": "limit_cycle_",
+                    "history": "history_", "n_curves": "n_curves_", "lengths": "lengths_", "rate": "rate_"}
 
     def __init__(self, max_iter: int = 30, tol: float = 1e-6, window: int | None = None, rate: float | None = None,
-                 subtask: int | None = None, arm: int | str = 0):
+                 subtask: int | None = None, arm: int | str | None = None):
         self.max_iter = max_iter
         self.tol = tol
         self.window = window
@@ -281,25 +225,20 @@ class CurveAverager:
         self.arm = arm
 
     # -- fitting
-    def _validate_params(self) -> None:
-        if not isinstance(self.max_iter, (int, np.integer)) or self.max_iter < 1:
-            raise LapsimError(f"CurveAverager: max_iter must be an integer >= 1, got {self.max_iter!r}")
-        if not np.isfinite(self.tol) or self.tol < 0:
-            raise LapsimError(f"CurveAverager: tol must be finite and >= 0, got {self.tol!r}")
-        if self.rate is not None and (not np.isfinite(self.rate) or self.rate <= 0):
-            raise LapsimError(f"CurveAverager: rate must be positive, got {self.rate!r}")
-
     def fit(self, curves, y=None) -> "CurveAverager":
-        """Average ``curves`` (a sequence of (T_k, 7) or (T_k, 3) arrays, or a demonstration set)."""
+        """Average ``curves``, a sequence of (T_k, 7) or (T_k, 3) arrays (their rate: the ``rate`` parameter)."""
         self._validate_params()
-        rate = self.rate
-        if hasattr(curves, "demos"):
-            if self.subtask is None:
-                raise LapsimError(
-                    "CurveAverager: fitting a demonstration set needs subtask=<index of the automated subtask>"
-                )
-            rate = float(curves.rate) if rate is None else rate
-            curves = curves_from_demos(curves, self.subtask, self.arm)
+        return self._fit(curves, self.rate)
+
+    def fit_demoset(self, demoset) -> "CurveAverager":
+        """Average the ``subtask`` of ``arm`` over a demonstration set (:func:`lapsim.learn.adapters.curves_from_demos`)."""
+        self._validate_params()
+        if self.subtask is None:
+            raise LapsimError("CurveAverager: fitting a demonstration set needs subtask=<index of the automated subtask>")
+        rate = float(demoset.rate) if self.rate is None else self.rate
+        return self._fit(curves_from_demos(demoset, self.subtask, self.arm), rate)
+
+    def _fit(self, curves, rate) -> "CurveAverager":
         data = _check_curves(curves)
         m = len(data)
         # initial reference: merge two by two, weights = number of curves represented
@@ -354,11 +293,8 @@ class CurveAverager:
         self.normalized_ = normalize_by_initial_pose(reference)
         self.rate_ = rate
         self.t_ = None if rate is None else np.arange(self.length_) / rate
+        self.n_features_in_ = int(reference.shape[1])
         return self
-
-    def _check_fitted(self) -> None:
-        if not hasattr(self, "average_"):
-            raise LapsimError("CurveAverager: not fitted yet; call fit(curves) first")
 
     def execute(self, T_in, R_in=None, R_ta=None, T_ta=None) -> np.ndarray:
         """:func:`execute_relative` of this model's ``normalized_``."""
@@ -366,39 +302,14 @@ class CurveAverager:
         return execute_relative(self.normalized_, T_in, R_in, R_ta, T_ta)
 
     # -- persistence
-    def get_params(self) -> dict[str, Any]:
-        return {"max_iter": self.max_iter, "tol": self.tol, "window": self.window, "rate": self.rate,
-                "subtask": self.subtask, "arm": self.arm}
-
-    def save(self, path: str | Path) -> Path:
-        self._check_fitted()
-        meta = {"params": self.get_params(), "n_iter": self.n_iter_, "converged": self.converged_,
-                "limit_cycle": self.limit_cycle_,
-                "history": [h if np.isfinite(h) else None for h in self.history_], "n_curves": self.n_curves_,
-                "lengths": self.lengths_, "rate": self.rate_}
-        return save_model(path, MODEL_KIND, {"average": self.average_, "normalized": self.normalized_,
-                                             "reference_init": self.reference_init_}, meta)
-
-    @classmethod
-    def load(cls, path: str | Path) -> "CurveAverager":
-        arrays, meta, _ = load_model(path, MODEL_KIND)
-        try:
-            obj = cls(**meta["params"])
-            obj.average_ = np.asarray(arrays["average"], dtype=np.float64)
-            obj.normalized_ = np.asarray(arrays["normalized"], dtype=np.float64)
-            obj.reference_init_ = np.asarray(arrays["reference_init"], dtype=np.float64)
-            obj.n_iter_ = int(meta["n_iter"])
-            obj.converged_ = bool(meta["converged"])
-            obj.limit_cycle_ = bool(meta["limit_cycle"])
-            obj.history_ = [float("inf") if h is None else float(h) for h in meta["history"]]
-            obj.n_curves_ = int(meta["n_curves"])
-            obj.lengths_ = [int(v) for v in meta["lengths"]]
-            obj.rate_ = meta["rate"]
-        except (KeyError, TypeError, ValueError) as exc:
-            raise LapsimError(f"{path}: curve-average model is missing or has a bad field ({exc})") from None
-        if obj.average_.ndim != 2 or obj.average_.shape[1] not in (3, 7) or obj.normalized_.shape != obj.average_.shape:
-            raise LapsimError(f"{path}: field 'average' has shape {obj.average_.shape}; expected (tau, 3) or (tau, 7)")
-        obj.length_ = int(obj.average_.shape[0])
-        obj.shift_functions_ = []
-        obj.t_ = None if obj.rate_ is None else np.arange(obj.length_) / float(obj.rate_)
-        return obj
+    def _restore(self) -> None:
+        self.history_ = [float("inf") if h is None else float(h) for h in self.history_]
+        self.average_ = np.asarray(self.average_, dtype=np.float64)
+        self.normalized_ = np.asarray(self.normalized_, dtype=np.float64)
+        if self.average_.ndim != 2 or self.average_.shape[1] not in (3, 7) or \
+                self.normalized_.shape != self.average_.shape:
+            raise LapsimError(f"field 'average' has shape {self.average_.shape}; expected (tau, 3) or (tau, 7)")
+        self.length_ = int(self.average_.shape[0])
+        self.n_features_in_ = int(self.average_.shape[1])
+        self.shift_functions_ = []
+        self.t_ = None if self.rate_ is None else np.arange(self.length_) / float(self.rate_)

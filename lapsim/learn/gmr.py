@@ -1,186 +1,28 @@
-"""GMM/GMR learning of a generalized trajectory with motion primitives from adaptive mean shift.
-
-The pipeline of the paper (000, Fig. 1), as :class:`GMRModel`:
-
-1. **Alignment.** Every demonstration is split at its subtask landmarks (labels) and each subtask is aligned
-   to the same subtask of the reference, the demonstration with the longest time span, by multi-dimensional
-   DTW (``lapsim.learn.dtw``; on per-dimension standardized signals so that radians and metres weigh alike);
-   the aligned pieces are joined back on the reference time base ``t_`` (T = {T_t, T_s}).
-2. **PCA** of the spatial components (time kept out) keeping ``variance`` (95 %) of the variance, on the
-   standardized signals (Eq. 2-3): x_s = A z, z = (T_s - m) / s.
-3. **Initial bandwidth** h0 by the Sheather-Jones plug-in rule (solve-the-equation) on latent-space
-   distances (``lapsim.learn.bandwidth.latent_bandwidth``, rule "distance": distances between random pairs
-   of latent points). The M aligned demonstrations repeat one curve and neighbouring samples nearly repeat
-   each other, so the rule is given N pairs (the samples of one aligned demonstration), not M N.
-4. **Primitives**: adaptive mean shift (Eq. 4-7) of the latent spatial data; its modes are the motion
-   primitives, their number is K. Baselines sharing everything else: ``primitives="fixed"`` (mean shift with
-   the fixed bandwidth h0) and ``"kmeans"`` (k-means with ``n_components`` clusters, by default the K the
-   adaptive method finds); ``pca=False`` skips step 2 (the latent space is then the standardized signals).
-5. **GMM** on [time, latent] by EM initialised from the clusters (weights, means and covariances of each
-   cluster); ``em="sklearn"`` runs scikit-learn's ``GaussianMixture`` (weights_init, means_init,
-   precisions_init), the default runs the same EM vectorised (``_FullGMM``, tested equal to it).
-6. **Projection back** (Eq. 9): mu_k = [mu_t; m + W mu''_s], Sigma_k = B Sigma''_k B' with
-   B = blockdiag(1, W), W = diag(s) A'; the PCA residual covariance of each component (weighted by the EM
-   responsibilities) and a small ridge are added to the spatial block so that Sigma_k stays positive definite.
-7. **GMR** (Eq. 10-13): for every time t the conditional mean sum_k beta_k(t) [mu_s,k + Sigma_st,k
-   Sigma_tt,k^-1 (t - mu_t,k)] and covariance. ``cov="total"`` (default) is the covariance of the Gaussian
-   mixture of Eq. 12 (sum_k beta_k (Sigma_hat_k + mu_hat_k mu_hat_k') - mu_hat mu_hat'), which is what
-   recovers the demonstrations' variance; ``cov="eq13"`` is the paper's Eq. 13, sum_k beta_k^2 Sigma_hat_k.
-   Eq. 11 in the paper prints "+" before Sigma_st Sigma_tt^-1 Sigma_ts; the conditional covariance has "-".
-
-Time is seconds from the first sample of each demonstration. Inputs: a list of (T_k, D) arrays with label
-arrays (T_k,) (non-decreasing subtask indices; None: one subtask) and either ``rate`` (Hz) or ``times``;
-or a demonstration set (``lapsim.demos.DemoSet``) with ``arm=`` and ``space="joint"`` (the arm's joints) or
-``"tip"`` (its tool-tip position, x y z in m).
-
-Bad input is refused with a LapsimError naming the demonstration and field: fewer than two
-demonstrations, ragged dimensions, NaN or infinite values (the first bad block is named), labels or times
-of the wrong length, decreasing labels or times, a demonstration too short, all signals constant, and a
-subtask missing from some demonstration (``missing="drop"`` drops such demonstrations instead and records
-them in ``dropped_``). A constant dimension is kept: its standardization scale is set to 1, PCA gives it no
-latent axis, and the model reproduces the constant.
+"""GMM/GMR learning of a generalized trajectory with motion primitives from adaptive mean shift (paper 000):
+:class:`GMRModel` -- DTW alignment, PCA, Sheather-Jones h0, adaptive mean shift, EM, projection back (Eq. 9)
+and GMR (Eq. 10-13). The pipeline, its options and its deviations from the paper: ``docs/learn/gmr.md``.
 """
 
 from __future__ import annotations
 
 import math
 import time as _time
-from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 
 from lapsim.errors import LapsimError
 from lapsim.learn import dtw as _dtw
-from lapsim.learn._persist import load_model, save_model
+from lapsim.learn.adapters import demoset_arrays
+from lapsim.learn.base import Estimator, boolean, integer, mapping, options, real
 from lapsim.learn.bandwidth import latent_bandwidth
 from lapsim.learn.meanshift import AdaptiveMeanShift
+from lapsim.learn.sequences import check_demonstrations
 
-__all__ = ["GMRModel", "gmr_predict", "demoset_arrays", "align_demonstrations"]
+__all__ = ["GMRModel", "gmr_predict", "align_demonstrations"]
 
 MODEL_KIND = "gmr"
 _PRIMITIVES = ("adaptive", "fixed", "kmeans")
-
-
-# ------------------------------------------------------------------------------------------------
-# inputs
-
-
-def demoset_arrays(ds, arm: str | None = None, space: str = "joint"):
-    """A demonstration set as (arrays, labels, times, names, units) for one arm.
-
-    ``space="joint"``: the arm's joint columns (``demo.joints(arm)``), names '{arm}/{joint}' and the set's
-    joint units; ``"tip"``: the arm's tool-tip position (x, y, z in m).
-    """
-    arms = tuple(getattr(ds, "arms", ()))
-    if arm is None:
-        if len(arms) != 1:
-            raise LapsimError(f"demonstration set: it has arms {', '.join(arms) or '(none)'}; pass arm=")
-        arm = arms[0]
-    if arm not in arms:
-        raise LapsimError(f"demonstration set: unknown arm {arm!r} (arms: {', '.join(map(str, arms))})")
-    demos = list(getattr(ds, "demos", []))
-    arrays, labels, times = [], [], []
-    if space == "joint":
-        all_names = tuple(getattr(ds, "joint_names", ()))
-        all_units = tuple(getattr(ds, "joint_units", ())) or ("",) * len(all_names)
-        cols = [i for i, n in enumerate(all_names) if n.split("/", 1)[0] == arm]
-        names = [all_names[i] for i in cols]
-        units = [all_units[i] if i < len(all_units) else "" for i in cols]
-        for d in demos:
-            arrays.append(np.asarray(d.joints(arm, all_names or None), dtype=np.float64))
-    elif space == "tip":
-        a_idx = arms.index(arm)
-        names = [f"{arm}/tip_{c}" for c in "xyz"]
-        units = ["m", "m", "m"]
-        for d in demos:
-            arrays.append(np.asarray(d.tip_pos, dtype=np.float64)[:, a_idx, :])
-    else:
-        raise LapsimError(f"space must be 'joint' or 'tip', got {space!r}")
-    for d in demos:
-        labels.append(np.asarray(d.label))
-        times.append(np.asarray(d.t, dtype=np.float64))
-    return arrays, labels, times, names, units
-
-
-def _first_bad_block(bad: np.ndarray) -> tuple[int, int]:
-    rows = np.nonzero(bad.any(axis=1))[0]
-    start = int(rows[0])
-    end = start
-    while end + 1 < bad.shape[0] and bad[end + 1].any():
-        end += 1
-    return start, end
-
-
-def _check_inputs(demos, labels, rate, times):
-    if not isinstance(demos, (list, tuple)):
-        if isinstance(demos, np.ndarray) and demos.ndim == 3:
-            demos = list(demos)
-        else:
-            raise LapsimError("GMR: demonstrations must be a list of (T_k, D) arrays or a demonstration set")
-    M = len(demos)
-    if M < 2:
-        raise LapsimError(f"GMR: need at least 2 demonstrations to generalize, got {M}")
-    X = []
-    D = None
-    for k, x in enumerate(demos):
-        try:
-            a = np.array(x, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise LapsimError(f"GMR: demonstration {k} is not a numeric (T, D) array (ragged or non-numeric)") from None
-        if a.ndim == 1:
-            a = a[:, None]
-        if a.ndim != 2:
-            raise LapsimError(f"GMR: demonstration {k}: expected shape (T, D), got {a.shape}")
-        if a.shape[0] < 2:
-            raise LapsimError(f"GMR: demonstration {k} has {a.shape[0]} sample(s); at least 2 are needed")
-        if D is None:
-            D = a.shape[1]
-        elif a.shape[1] != D:
-            raise LapsimError(f"GMR: demonstration {k} has {a.shape[1]} dimensions, demonstration 0 has {D}")
-        bad = ~np.isfinite(a)
-        if bad.any():
-            s, e = _first_bad_block(bad)
-            cols = sorted(set(np.nonzero(bad[s : e + 1].any(axis=0))[0].tolist()))
-            raise LapsimError(
-                f"GMR: demonstration {k} has NaN/infinite values in samples {s}..{e} (dimensions {cols}); "
-                "interpolate them first (lapsim.preprocess.interpolate_nans)"
-            )
-        X.append(a)
-    L = []
-    for k, a in enumerate(X):
-        if labels is None:
-            lab = np.zeros(a.shape[0], dtype=np.int64)
-        else:
-            if len(labels) != M:
-                raise LapsimError(f"GMR: {len(labels)} label arrays for {M} demonstrations")
-            lab = np.asarray(labels[k])
-            if lab.shape != (a.shape[0],):
-                raise LapsimError(f"GMR: demonstration {k}: labels have shape {lab.shape}, expected ({a.shape[0]},)")
-            if not np.issubdtype(lab.dtype, np.integer):
-                if not np.all(np.isfinite(lab)) or np.any(lab != np.round(lab)):
-                    raise LapsimError(f"GMR: demonstration {k}: labels must be integer subtask indices")
-            lab = lab.astype(np.int64)
-            if np.any(np.diff(lab) < 0):
-                i = int(np.nonzero(np.diff(lab) < 0)[0][0])
-                raise LapsimError(f"GMR: demonstration {k}: labels decrease at sample {i + 1} (must be non-decreasing)")
-        L.append(lab)
-    T = []
-    if times is not None:
-        if len(times) != M:
-            raise LapsimError(f"GMR: {len(times)} time arrays for {M} demonstrations")
-        for k, a in enumerate(X):
-            t = np.asarray(times[k], dtype=np.float64)
-            if t.shape != (a.shape[0],):
-                raise LapsimError(f"GMR: demonstration {k}: times have shape {t.shape}, expected ({a.shape[0]},)")
-            if not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0):
-                raise LapsimError(f"GMR: demonstration {k}: times must be finite and strictly increasing")
-            T.append(t - t[0])
-    else:
-        if rate is None or not (np.isfinite(rate) and rate > 0):
-            raise LapsimError(f"GMR: give the sample rate (Hz, > 0) or the time arrays; got rate={rate!r}")
-        T = [np.arange(a.shape[0]) / float(rate) for a in X]
-    return X, L, T
 
 
 # ------------------------------------------------------------------------------------------------
@@ -380,7 +222,7 @@ class _FullGMM:
 # the estimator
 
 
-class GMRModel:
+class GMRModel(Estimator):
     """GMM/GMR model of a set of demonstrations with motion primitives from mean shift (see module doc).
 
     Parameters: ``primitives`` ("adaptive" | "fixed" | "kmeans"), ``n_components`` (K for k-means; None: the
@@ -404,6 +246,26 @@ class GMRModel:
     """
 
     model_kind = MODEL_KIND
+    _parameters = {
+        "primitives": options(*_PRIMITIVES), "n_components": integer(1, none=True), "pca": boolean(),
+        "variance": real(0.0, 1.0, lo_open=True), "bandwidth": real(0.0, lo_open=True, none=True),
+        "bandwidth_rule": options("distance", "marginal", "pooled"), "bandwidth_pairs": integer(2, none=True),
+        "standardize": boolean(), "dtw_window": integer(1, none=True), "min_cluster": real(0.0, 1.0),
+        "reg_covar": real(0.0), "ridge": real(0.0), "max_iter": integer(1), "tol": real(0.0),
+        "cov": options("total", "eq13"), "em": options("lapsim", "sklearn"), "missing": options("error", "drop"),
+        "meanshift": mapping(none=True), "random_state": integer(0, none=True),
+    }
+    _fitted_arrays = {
+        "priors": "priors_", "means": "means_", "covariances": "covariances_", "priors_latent": "priors_latent_",
+        "means_latent": "means_latent_", "covariances_latent": "covariances_latent_", "A": "A_",
+        "pca_mean": "pca_mean_", "scale": "scale_", "explained_variance_ratio": "explained_variance_ratio_",
+        "t": "t_", "ref_labels": "ref_labels_", "bandwidths": "bandwidths_",
+    }
+    _fitted_meta = {
+        "K": "K_", "n_modes": "n_modes_", "h0": "h0_", "reference_index": "reference_index_",
+        "dim_names": "dim_names_", "dim_units": "dim_units_", "dropped": "dropped_", "converged": "converged_",
+        "n_iter": "n_iter_", "timings": "timings_", "n_features_in": "n_features_in_",
+    }
 
     def __init__(self, primitives: str = "adaptive", n_components: int | None = None, pca: bool = True,
                  variance: float = 0.95, bandwidth: float | None = None, bandwidth_rule: str = "distance",
@@ -430,54 +292,24 @@ class GMRModel:
         self.meanshift = meanshift
         self.random_state = random_state
 
-    # -- parameters ------------------------------------------------------------------------------------
-    def get_params(self, deep: bool = True) -> dict[str, Any]:
-        keys = ("primitives", "n_components", "pca", "variance", "bandwidth", "bandwidth_rule", "bandwidth_pairs",
-                "standardize",
-                "dtw_window", "min_cluster", "reg_covar", "ridge", "max_iter", "tol", "cov", "em", "missing",
-                "meanshift", "random_state")
-        return {k: getattr(self, k) for k in keys}
-
-    def set_params(self, **params) -> "GMRModel":
-        for k, v in params.items():
-            if k not in self.get_params():
-                raise LapsimError(f"GMR: unknown parameter {k!r}")
-            setattr(self, k, v)
-        return self
-
-    def _validate_params(self):
-        if self.primitives not in _PRIMITIVES:
-            raise LapsimError(f"GMR: primitives must be one of {', '.join(_PRIMITIVES)}, got {self.primitives!r}")
-        if not (0.0 < float(self.variance) <= 1.0):
-            raise LapsimError(f"GMR: variance must be in (0, 1], got {self.variance!r}")
-        if self.n_components is not None and (int(self.n_components) != self.n_components or self.n_components < 1):
-            raise LapsimError(f"GMR: n_components must be a positive integer, got {self.n_components!r}")
-        if self.missing not in ("error", "drop"):
-            raise LapsimError(f"GMR: missing must be 'error' or 'drop', got {self.missing!r}")
-        if self.em not in ("lapsim", "sklearn"):
-            raise LapsimError(f"GMR: em must be 'lapsim' or 'sklearn', got {self.em!r}")
-        if self.cov not in ("total", "eq13"):
-            raise LapsimError(f"GMR: cov must be 'total' or 'eq13', got {self.cov!r}")
-        if self.bandwidth is not None and not (np.isfinite(self.bandwidth) and self.bandwidth > 0):
-            raise LapsimError(f"GMR: bandwidth must be a positive number, got {self.bandwidth!r}")
-
     # -- fitting ---------------------------------------------------------------------------------------
-    def fit(self, demos, labels=None, rate: float | None = None, times=None, *, arm: str | None = None,
-            space: str = "joint", names: Sequence[str] | None = None, units: Sequence[str] | None = None):
-        """Fit on arrays (list of (T_k, D), labels, rate or times) or on a demonstration set (arm=, space=)."""
-        with _single_thread_blas():
-            return self._fit(demos, labels, rate, times, arm=arm, space=space, names=names, units=units)
-
-    def _fit(self, demos, labels, rate, times, *, arm, space, names, units):
+    def fit(self, demos, labels=None, rate: float | None = None, times=None, *,
+            names: Sequence[str] | None = None, units: Sequence[str] | None = None) -> "GMRModel":
+        """Fit on a list of (T_k, D) arrays with their labels (T_k,) and ``rate`` (Hz) or ``times`` (s);
+        ``names``/``units`` label the D columns."""
         self._validate_params()
+        with _single_thread_blas():
+            return self._fit(demos, labels, rate, times, names=names, units=units)
+
+    def fit_demoset(self, demoset, *, arm: str | int | None = None, space: str = "joint") -> "GMRModel":
+        """Fit one arm of a demonstration set in joint or tool-tip space (:func:`lapsim.learn.adapters.demoset_arrays`)."""
+        data = demoset_arrays(demoset, arm=arm, space=space)
+        return self.fit(data.arrays, data.labels, times=data.times, names=data.names, units=data.units)
+
+    def _fit(self, demos, labels, rate, times, *, names, units):
         timings: dict[str, float] = {}
         t0 = _time.perf_counter()
-        if hasattr(demos, "demos") and hasattr(demos, "rate"):
-            arrays, labels, times, ds_names, ds_units = demoset_arrays(demos, arm=arm, space=space)
-            names = ds_names if names is None else names
-            units = ds_units if units is None else units
-            demos = arrays
-        X, L, T = _check_inputs(demos, labels, rate, times)
+        X, L, T = check_demonstrations(demos, labels, rate, times)
         D = X[0].shape[1]
         self.dim_names_ = [str(n) for n in names] if names is not None else [f"x{d}" for d in range(D)]
         if len(self.dim_names_) != D:
@@ -685,10 +517,6 @@ class GMRModel:
         return gm
 
     # -- prediction ------------------------------------------------------------------------------------
-    def _check_fitted(self):
-        if not hasattr(self, "priors_"):
-            raise LapsimError("GMR: the model is not fitted (call fit or GMRModel.load)")
-
     def predict(self, t=None):
         """Generalized trajectory: GMR mean (T, D) and covariance (T, D, D) at times ``t`` (default ``t_``)."""
         self._check_fitted()
@@ -716,62 +544,9 @@ class GMRModel:
         }
 
     # -- persistence -----------------------------------------------------------------------------------
-    def save(self, path: str | Path) -> Path:
-        """Write the fitted model as plain data (npz + JSON header, no pickle)."""
-        self._check_fitted()
-        arrays = {
-            "priors": self.priors_, "means": self.means_, "covariances": self.covariances_,
-            "priors_latent": self.priors_latent_, "means_latent": self.means_latent_,
-            "covariances_latent": self.covariances_latent_, "A": self.A_, "pca_mean": self.pca_mean_,
-            "scale": self.scale_, "explained_variance_ratio": self.explained_variance_ratio_, "t": self.t_,
-            "ref_labels": self.ref_labels_, "bandwidths": self.bandwidths_,
-        }
-        params = self.get_params()
-        meta = {
-            "params": params, "K": self.K_, "n_modes": self.n_modes_, "h0": self.h0_,
-            "reference_index": self.reference_index_, "dim_names": self.dim_names_, "dim_units": self.dim_units_,
-            "dropped": [int(k) for k in self.dropped_], "converged": self.converged_, "n_iter": self.n_iter_,
-            "timings": self.timings_, "n_features_in": self.n_features_in_,
-        }
-        return save_model(path, MODEL_KIND, arrays, meta)
-
-    @classmethod
-    def load(cls, path: str | Path) -> "GMRModel":
-        """Read a model written by :meth:`save` (predict works; ``aligned_`` and ``labels_`` are not stored)."""
-        arrays, meta, _ = load_model(path, kind=MODEL_KIND)
-        need = ("priors", "means", "covariances", "A", "pca_mean", "scale", "t", "ref_labels")
-        for k in need:
-            if k not in arrays:
-                raise LapsimError(f"{path}: field {k!r} missing from the GMR model")
-        params = dict(meta.get("params", {}))
-        model = cls(**{k: v for k, v in params.items() if k in cls().get_params()})
-        K = int(meta.get("K", arrays["priors"].size))
-        D = int(meta.get("n_features_in", arrays["means"].shape[1] - 1))
-        if arrays["priors"].shape != (K,) or arrays["means"].shape != (K, 1 + D) or \
-                arrays["covariances"].shape != (K, 1 + D, 1 + D):
-            raise LapsimError(f"{path}: fields 'priors'/'means'/'covariances' have inconsistent shapes")
-        model.priors_ = arrays["priors"]
-        model.means_ = arrays["means"]
-        model.covariances_ = arrays["covariances"]
-        model.priors_latent_ = arrays.get("priors_latent")
-        model.means_latent_ = arrays.get("means_latent")
-        model.covariances_latent_ = arrays.get("covariances_latent")
-        model.A_ = arrays["A"]
-        model.pca_mean_ = arrays["pca_mean"]
-        model.scale_ = arrays["scale"]
-        model.explained_variance_ratio_ = arrays.get("explained_variance_ratio")
-        model.t_ = arrays["t"]
-        model.ref_labels_ = arrays["ref_labels"]
-        model.bandwidths_ = arrays.get("bandwidths")
-        model.K_ = K
-        model.n_modes_ = int(meta.get("n_modes", K))
-        model.h0_ = float(meta.get("h0", float("nan")))
-        model.reference_index_ = int(meta.get("reference_index", 0))
-        model.dim_names_ = list(meta.get("dim_names", [f"x{d}" for d in range(D)]))
-        model.dim_units_ = list(meta.get("dim_units", [""] * D))
-        model.dropped_ = list(meta.get("dropped", []))
-        model.converged_ = bool(meta.get("converged", True))
-        model.n_iter_ = int(meta.get("n_iter", 0))
-        model.timings_ = dict(meta.get("timings", {}))
-        model.n_features_in_ = D
-        return model
+    def _restore(self) -> None:
+        """After :meth:`load`: predict works; ``aligned_`` and ``labels_`` are not stored."""
+        K, D = int(self.K_), int(self.n_features_in_)
+        if self.priors_.shape != (K,) or self.means_.shape != (K, 1 + D) or \
+                self.covariances_.shape != (K, 1 + D, 1 + D):
+            raise LapsimError("fields 'priors'/'means'/'covariances' have inconsistent shapes")

@@ -19,6 +19,7 @@ import numpy as np
 
 from lapsim.errors import LapsimError
 from lapsim.learn import dtw as _dtw
+from lapsim.learn.sequences import check_demonstrations
 
 __all__ = ["rms_error", "per_dimension_rms", "dimension_kinds", "rms_report", "align_to_model", "leave_one_out"]
 
@@ -137,21 +138,17 @@ def align_to_model(model, x, labels=None) -> np.ndarray:
     return out
 
 
-def leave_one_out(demos, labels=None, rate: float | None = None, times=None, *, arm: str | None = None,
-                  space: str = "joint", names=None, units=None, **params) -> dict[str, Any]:
+def leave_one_out(demos, labels=None, rate: float | None = None, times=None, *, names=None, units=None,
+                  **params) -> dict[str, Any]:
     """Fit on all demonstrations but one, align the left-out one to the model (DTW), score it (Eq. 14).
 
-    ``params`` go to GMRModel. Returns {"per_demo": [rms_report, ...], "rotational_deg": mean, "translation_mm":
-    mean, "all": mean, "K": [K of each fit]}.
+    ``demos``, ``labels``, ``rate``/``times``: as :meth:`GMRModel.fit` (a demonstration set goes through
+    :func:`lapsim.learn.adapters.demoset_arrays`). ``params`` go to GMRModel. Returns {"per_demo":
+    [rms_report, ...], "rotational_deg": mean, "translation_mm": mean, "all": mean, "K": [K of each fit]}.
     """
-    from lapsim.learn.gmr import GMRModel, _check_inputs, demoset_arrays
+    from lapsim.learn.gmr import GMRModel
 
-    if hasattr(demos, "demos") and hasattr(demos, "rate"):
-        arrays, labels, times, ds_names, ds_units = demoset_arrays(demos, arm=arm, space=space)
-        names = ds_names if names is None else names
-        units = ds_units if units is None else units
-        demos = arrays
-    X, L, T = _check_inputs(demos, labels, rate, times)
+    X, L, T = check_demonstrations(demos, labels, rate, times)
     M = len(X)
     if M < 3:
         raise LapsimError(f"leave-one-out: needs at least 3 demonstrations (2 to fit, 1 to score), got {M}")

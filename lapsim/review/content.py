@@ -387,7 +387,7 @@ def _log_path(rec, arm: str, layout: Layout, what: str, pos: np.ndarray, quat: n
 
 def _log_recognizer(rec, model, path: Path, ds, layout: Layout) -> None:
     rr = _rr()
-    from lapsim.learn.recognition import segment_pairs
+    from lapsim.learn.adapters import segment_pairs
 
     rec.log("log/events", rr.TextLog(
         f"completion recognizer {path.name}: {model.n_states_manual_} manual + {model.n_states_auto_} automatic "

@@ -169,7 +169,7 @@ def gmm_table(sets: Sequence[tuple[str, str | Path]], *, n_subsets: int = 5, lea
     ``leave_out`` is 0 or the set is too small), each instrument fitted by the four methods; the RMS of Eq. 14
     in-sample (rotational deg, translation mm) and on the left-out demonstrations, K and h0; mean and sd over
     the subsets; the paper's figures beside; and whether the paper's ordering holds."""
-    from lapsim.learn.gmr import demoset_arrays
+    from lapsim.learn.adapters import demoset_arrays
     from lapsim.learn.metrics import align_to_model, rms_report
 
     if isinstance(n_subsets, bool) or int(n_subsets) < 1:
@@ -191,7 +191,10 @@ def gmm_table(sets: Sequence[tuple[str, str | Path]], *, n_subsets: int = 5, lea
             m: {a: {"rot": [], "lin": [], "rot_held": [], "lin_held": [], "K": [], "h0": [], "fit_s": []}
                 for a in arms} for m in GMM_METHODS}
         per_subset = []
-        arm_data = {arm: demoset_arrays(ds, arm=arm, space="joint") for arm in arms}
+        arm_data = {}
+        for arm in arms:
+            d = demoset_arrays(ds, arm=arm, space="joint")
+            arm_data[arm] = (d.arrays, d.labels, d.times, d.names, d.units)
         _progress(f"gmm-table: {label} ({ds.task}, {M} demonstrations, {n_sub} subset(s) of {M - lo})", progress)
         for s_i, idx in enumerate(subsets):
             held = np.setdiff1d(np.arange(M), idx)
@@ -432,7 +435,8 @@ def keypoints_table(sets: Sequence[tuple[str, str | Path, int | None]], *, repea
     pipeline with PCA (Gen-1) and without (Gen-2), and records the per-stage times and the cumulative RMSE
     (positions mm and angles deg, linear time scaling)."""
     from lapsim.commands.learn import keypoint_display
-    from lapsim.learn.keypoints import KeypointModel, demo_arrays
+    from lapsim.learn.adapters import demoset_arrays
+    from lapsim.learn.keypoints import KeypointModel
     from lapsim.learn.kp_metrics import cumulative_rmse
 
     if isinstance(repeats, bool) or int(repeats) < 1:
@@ -450,9 +454,8 @@ def keypoints_table(sets: Sequence[tuple[str, str | Path, int | None]], *, repea
         n_use = M if n is None or n >= M else int(n)
         if n_use < 2:
             raise LapsimError(f"{ds.path}: the key-point pipeline needs at least 2 demonstrations")
-        arrays_all, _ = demo_arrays(ds, arm=a, space=space)
-        units = ["m", "m", "m", "rad", "rad", "rad"] if space == "tip" else [
-            u for nm, u in zip(ds.joint_names, ds.joint_units) if nm.split("/", 1)[0] == a]
+        data = demoset_arrays(ds, arm=a, space=space, orientation=space == "tip")
+        arrays_all, units = data.arrays, data.units
         runs = []
         _progress(f"keypoints: {label} ({ds.task}, {n_use} of {M} demonstrations, arm {a}, {repeats} runs)", progress)
         for r in range(int(repeats)):

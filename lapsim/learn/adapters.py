@@ -1,0 +1,206 @@
+"""Demonstration sets (:class:`lapsim.demos.DemoSet`) as the arrays the estimators fit.
+
+The one adapter layer of :mod:`lapsim.learn`: the estimators' ``fit`` takes arrays, their ``fit_demoset``
+comes through here. One naming of columns, the format's joint-name style ``<arm>/<name>``:
+
+- joint space: the set's joint names (``left/pitch``, ``left/insertion``, ...) and joint units;
+- tool-tip space: ``<arm>/tip_x``, ``<arm>/tip_y``, ``<arm>/tip_z`` (m, task frame) and, with
+  ``orientation=True``, ``<arm>/tip_rx``, ``<arm>/tip_ry``, ``<arm>/tip_rz``: the rotation vector (rad) of
+  ``R_ref^-1 R_t``, ``R_ref`` the first sample of the first demonstration (one common reference, so that the
+  columns mean the same in every demonstration).
+
+One default per argument: ``arm=None`` is the set's only arm (a set with several arms needs ``arm=``; an arm
+is a name or an index), ``space="joint"``, ``orientation=False``; ``subtask=None`` in :func:`segment_pairs`
+is the first manual subtask followed by an automatable one; ``arms=None`` there means every arm.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from lapsim.errors import LapsimError
+
+__all__ = ["DemoArrays", "demoset_arrays", "curves_from_demos", "observations_from_demo", "segment_pairs",
+           "default_subtask", "arm_index"]
+
+SPACES = ("joint", "tip")
+
+
+@dataclass
+class DemoArrays:
+    """One arm of a demonstration set as arrays, one entry per demonstration."""
+
+    arrays: list[np.ndarray]  # (T_k, D) float64 (NaN kept)
+    labels: list[np.ndarray]  # (T_k,) subtask indices
+    times: list[np.ndarray]  # (T_k,) seconds
+    names: list[str]  # D column names
+    units: list[str]  # D units
+    rate: float  # Hz
+    arm: str
+    space: str
+    reference_quat: list[float] | None  # wxyz of R_ref (tip space with orientation), else None
+
+
+def arm_index(arm: int | str | None, names: Sequence[str], n_arms: int, where: str = "demonstration set") -> int:
+    """The index of ``arm`` (a name of ``names``, an index, or None: the only arm)."""
+    names = tuple(names)
+    if arm is None:
+        if n_arms != 1:
+            listed = ", ".join(map(str, names)) or f"{n_arms} unnamed"
+            raise LapsimError(f"{where}: it has arms {listed}; pass arm= to choose one")
+        return 0
+    if isinstance(arm, str):
+        if arm not in names:
+            raise LapsimError(f"{where}: unknown arm {arm!r} (arms: {', '.join(map(str, names)) or 'unnamed'})")
+        return names.index(arm)
+    a = int(arm)
+    if not 0 <= a < n_arms:
+        raise LapsimError(f"{where}: arm {arm} does not exist (there are {n_arms} arms)")
+    return a
+
+
+def _demos(ds) -> list:
+    demos = list(getattr(ds, "demos", []))
+    if not demos:
+        raise LapsimError("demonstration set: no demonstrations")
+    return demos
+
+
+def demoset_arrays(ds, arm: int | str | None = None, space: str = "joint", orientation: bool = False) -> DemoArrays:
+    """The demonstrations of ``ds`` for one arm in joint or tool-tip space (module docstring for the names)."""
+    if space not in SPACES:
+        raise LapsimError(f"space must be one of {', '.join(map(repr, SPACES))}, got {space!r}")
+    if orientation and space != "tip":
+        raise LapsimError("orientation=True applies to space='tip' only")
+    demos = _demos(ds)
+    arms = tuple(getattr(ds, "arms", ()))
+    a_idx = arm_index(arm, arms, len(arms) or np.asarray(demos[0].tip_pos).shape[1])
+    arm_name = str(arms[a_idx]) if arms else str(a_idx)
+    arrays: list[np.ndarray] = []
+    reference = None
+    if space == "joint":
+        all_names = tuple(getattr(ds, "joint_names", ()))
+        all_units = tuple(getattr(ds, "joint_units", ())) or ("",) * len(all_names)
+        cols = [i for i, n in enumerate(all_names) if n.split("/", 1)[0] == arm_name]
+        names = [all_names[i] for i in cols]
+        units = [all_units[i] if i < len(all_units) else "" for i in cols]
+        for d in demos:
+            arrays.append(np.asarray(d.joints(arm_name, all_names or None), dtype=np.float64))
+    else:
+        names = [f"{arm_name}/tip_{c}" for c in "xyz"]
+        units = ["m", "m", "m"]
+        for d in demos:
+            arrays.append(np.asarray(d.tip_pos, dtype=np.float64)[:, a_idx, :])
+        if orientation:
+            from scipy.spatial.transform import Rotation
+
+            names += [f"{arm_name}/tip_r{c}" for c in "xyz"]
+            units += ["rad", "rad", "rad"]
+            for k, d in enumerate(demos):
+                quat = np.asarray(d.tip_quat, dtype=np.float64)[:, a_idx, :]
+                if not np.all(np.isfinite(quat)):
+                    raise LapsimError(f"demonstration {k} ({getattr(d, 'name', '')}): field 'tip_quat' has NaN values")
+                if reference is None:
+                    reference = quat[0] / np.linalg.norm(quat[0])
+                    r_ref_inv = Rotation.from_quat(reference, scalar_first=True).inv()
+                rv = (r_ref_inv * Rotation.from_quat(quat, scalar_first=True)).as_rotvec()
+                arrays[k] = np.concatenate([arrays[k], rv], axis=1)
+    return DemoArrays(arrays=arrays, labels=[np.asarray(d.label) for d in demos],
+                      times=[np.asarray(d.t, dtype=np.float64) for d in demos], names=names, units=units,
+                      rate=float(ds.rate), arm=arm_name, space=space,
+                      reference_quat=None if reference is None else [float(v) for v in reference])
+
+
+# ----------------------------------------------------------------------------------- one subtask's curves
+def _segment(label: np.ndarray, subtask: int, where: str) -> slice:
+    idx = np.flatnonzero(np.asarray(label) == subtask)
+    if idx.size == 0:
+        raise LapsimError(f"{where}: subtask {subtask} is missing (no sample has label {subtask})")
+    if idx[-1] - idx[0] + 1 != idx.size:
+        raise LapsimError(f"{where}: subtask {subtask} is not one contiguous segment of labels")
+    return slice(int(idx[0]), int(idx[-1]) + 1)
+
+
+def curves_from_demos(ds, subtask: int, arm: int | str | None = None) -> list[np.ndarray]:
+    """The (T_k, 7) position + quaternion curves (``<arm>/tip_x .. tip_z, tip_qw .. tip_qz``: m and wxyz,
+    task frame, as the set stores them) of ``arm`` over ``subtask`` in every demonstration of ``ds``."""
+    out = []
+    for k, d in enumerate(_demos(ds)):
+        pos = np.asarray(d.tip_pos)
+        if pos.ndim != 3:
+            raise LapsimError(f"demonstration {k}: field 'tip_pos' has shape {pos.shape}, expected (T, arms, 3)")
+        names = tuple(getattr(ds, "arms", ()) or getattr(d, "arms", ()))
+        a = arm_index(arm, names, pos.shape[1], f"demonstration {k}")
+        sl = _segment(d.label, subtask, f"demonstration {k}")
+        out.append(np.concatenate([pos[sl, a], np.asarray(d.tip_quat)[sl, a]], axis=1))
+    return out
+
+
+# ------------------------------------------------------------------------ recognizer observation pairs
+def observations_from_demo(demo, arms: Sequence[int | str] | None = None) -> np.ndarray:
+    """(T, 7 A) observations of a demonstration: per arm ``[tip_linvel (3), tip_angvel (3), jaw (1)]``.
+
+    ``arms``: indices or names of the arms to use, in that order (default: all, in the set's order)."""
+    lin = np.asarray(demo.tip_linvel, dtype=np.float64)
+    ang = np.asarray(demo.tip_angvel, dtype=np.float64)
+    jaw = np.asarray(demo.jaw, dtype=np.float64)
+    if lin.ndim != 3 or ang.shape != lin.shape or jaw.shape != lin.shape[:2]:
+        raise LapsimError(
+            f"demonstration: fields 'tip_linvel' {lin.shape}, 'tip_angvel' {ang.shape}, 'jaw' {jaw.shape} do not agree"
+        )
+    names = tuple(getattr(demo, "arms", ()))
+    idx = list(range(lin.shape[1])) if arms is None else [arm_index(a, names, lin.shape[1], "demonstration")
+                                                          for a in arms]
+    cols = [np.concatenate([lin[:, a], ang[:, a], jaw[:, a, None]], axis=1) for a in idx]
+    return np.concatenate(cols, axis=1)
+
+
+def default_subtask(ds) -> int:
+    """The first manual subtask followed by an automatable one (manifest field 'automatable')."""
+    auto = list(ds.automatable)
+    for s in range(len(auto) - 1):
+        if not auto[s] and auto[s + 1]:
+            return s
+    raise LapsimError("demonstration set: no manual subtask is followed by an automatable one (field 'automatable')")
+
+
+def segment_pairs(ds, subtask: int | None = None, arms: Sequence[int | str] | None = None):
+    """Cut a demonstration set into (manual segment, following automated segment) observation pairs.
+
+    ``subtask``: the manual subtask index (default: :func:`default_subtask`). In each demonstration the manual
+    segment is the contiguous run of label ``subtask`` that ends where label ``subtask + 1`` first appears, the
+    automated segment the contiguous run of ``subtask + 1`` that starts there. Returns
+    ``(manual list, automated list, subtask)``.
+    """
+    s = default_subtask(ds) if subtask is None else int(subtask)
+    auto = list(ds.automatable)
+    if not 0 <= s < len(auto) - 1:
+        raise LapsimError(f"demonstration set: subtask {s} has no following subtask (the set has {len(auto)})")
+    if auto[s] or not auto[s + 1]:
+        raise LapsimError(
+            f"demonstration set: subtask {s} must be manual and subtask {s + 1} automatable (field 'automatable')"
+        )
+    manual, automated = [], []
+    for k, d in enumerate(ds.demos):
+        obs = observations_from_demo(d, arms)
+        label = np.asarray(d.label)
+        nxt = np.flatnonzero(label == s + 1)
+        if nxt.size == 0:
+            raise LapsimError(f"demonstration {k}: subtask {s + 1} is missing (field 'label')")
+        b = int(nxt[0])
+        if b == 0 or label[b - 1] != s:
+            raise LapsimError(
+                f"demonstration {k}: subtask {s + 1} does not directly follow subtask {s} (field 'label')"
+            )
+        a = b
+        while a > 0 and label[a - 1] == s:
+            a -= 1
+        e = b
+        while e < label.size and label[e] == s + 1:
+            e += 1
+        manual.append(obs[a:b])
+        automated.append(obs[b:e])
+    return manual, automated, s
