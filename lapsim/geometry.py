@@ -56,6 +56,7 @@ __all__ = [
     "angle_between",
     "slerp",
     "slerp_resample",
+    "slerp_nlerp",
     "quat_mean",
     "quat_mean_batch",
     "axis_angle_matrix",
@@ -233,6 +234,24 @@ def slerp(q0, q1, s) -> np.ndarray:
         so = np.sin(omega)
         out = (np.sin((1.0 - s) * omega) / so)[..., None] * a + (np.sin(s * omega) / so)[..., None] * b
     return out / np.linalg.norm(out, axis=-1, keepdims=True)
+
+
+def slerp_nlerp(q0, q1, u: float, nlerp_above: float = 0.9995) -> np.ndarray:
+    """One interpolated quaternion at fraction ``u``, the short way round: SLERP, or the normalised linear
+    interpolation when ``<q0, q1> > nlerp_above`` (the two within about 3.6 degrees), where SLERP's
+    ``1 / sin`` loses precision. Inputs are normalised; no validation (the task oracles' interpolation,
+    kept in its own arithmetic so that recorded demonstrations do not change; :func:`slerp` is the
+    validated, vectorised one)."""
+    q0 = np.asarray(q0, dtype=float) / np.linalg.norm(q0)
+    q1 = np.asarray(q1, dtype=float) / np.linalg.norm(q1)
+    dot = float(q0 @ q1)
+    if dot < 0.0:
+        q1, dot = -q1, -dot
+    if dot > nlerp_above:
+        q = q0 + u * (q1 - q0)
+        return q / np.linalg.norm(q)
+    theta = np.arccos(min(1.0, dot))
+    return (np.sin((1.0 - u) * theta) * q0 + np.sin(u * theta) * q1) / np.sin(theta)
 
 
 def slerp_resample(q, s) -> np.ndarray:

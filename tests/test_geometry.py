@@ -213,3 +213,16 @@ def test_mujoco_kernels_agree_with_scipy():
     assert np.allclose(np.abs(np.sum(got * prod, axis=1)), 1.0, atol=1e-12)
     v = np.random.default_rng(0).normal(size=3)
     assert np.allclose(Q.mj_rotvecquat(q[0], v), ref[0].apply(v), atol=1e-12)
+
+
+def test_slerp_nlerp_matches_scipy_and_slerp():
+    q = _random_quats(60, 21)
+    p = q + 0.4 * np.random.default_rng(2).normal(size=q.shape)
+    near = q + 1e-4 * np.random.default_rng(3).normal(size=q.shape)  # the linear branch
+    for a, b in zip(np.concatenate([q, q]), np.concatenate([p, near])):
+        b = b / np.linalg.norm(b)
+        for u in (0.0, 0.3, 0.5, 1.0):
+            got = Q.slerp_nlerp(a, b if a @ b >= 0 else -b, u)
+            ref = Slerp([0.0, 1.0], Rotation.from_quat([a, b], scalar_first=True))([u]).as_quat(scalar_first=True)[0]
+            assert abs(abs(got @ ref) - 1.0) < 1e-9 and abs(np.linalg.norm(got) - 1.0) < 1e-9
+            assert abs(abs(got @ Q.slerp(a, -b, u)) - 1.0) < 1e-9  # the short arc whatever b's sign

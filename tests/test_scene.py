@@ -179,7 +179,7 @@ def test_task_frame_methods_match_mujoco(name):
         assert np.allclose(p2, p, atol=1e-12) and _same_rotation(q2, ref_q)
         pw, qw = scene.body_pose(body, frame="world")
         assert np.array_equal(pw, d.xpos[b]) and np.array_equal(qw, d.xquat[b])
-        pm, R = scene.body_pose(body, matrix=True)
+        _, R = scene.body_pose(body, matrix=True)
         assert np.allclose(R, rot.T @ d.xmat[b].reshape(3, 3), atol=1e-12)
     # arrays of points and of quaternions, free vectors
     pts, pq = scene.to_task(d.xpos[1:], d.xquat[1:])

@@ -71,14 +71,16 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 
+from lapsim import geometry
 from lapsim.envs.features import Evaluation, TaskProgress, progress_for
 from lapsim.errors import LapsimError, SimulationUnstable
+from lapsim.sim.robots import JAW_JOINTS
 from lapsim.sim.scene import Scene
 from lapsim.tasks import get_task, task_names
 
 #: default speeds of the action scale: hinge joints (rad/s), slide joints (m/s), jaws/handles (rad/s)
 DEFAULT_SPEED = {"hinge": 4.0, "slide": 0.1, "jaw": 5.0}
-_JAW_JOINTS = ("handle", "jaw")
+_JAW_JOINTS = JAW_JOINTS
 _MAX_ANGULAR_VELOCITY = 100.0  # rad/s, observation bound
 _MAX_LINEAR_VELOCITY = 10.0  # m/s, observation bound
 _MAX_POSITION = 1.0  # m, observation bound of the tip positions (task frame)
@@ -299,14 +301,10 @@ class LapsimEnv(gymnasium.Env):
         s = self.scene
         parts = [s.data.qpos[self.qpos_index], s.data.qvel[self.dof_index]]
         d = s.data
-        if s.task_site is not None:
-            R0, p0 = d.site_xmat[s.task_site].reshape(3, 3), d.site_xpos[s.task_site]
-        else:
-            R0, p0 = np.eye(3), np.zeros(3)
+        p0, R0 = s.task_frame()
         for sid in self._tip_sites:
-            pos = R0.T @ (d.site_xpos[sid] - p0)
-            quat = np.empty(4)
-            mujoco.mju_mat2Quat(quat, np.ascontiguousarray(R0.T @ d.site_xmat[sid].reshape(3, 3)).reshape(9))
+            pos = geometry.frame_points(p0, R0, d.site_xpos[sid])
+            quat = geometry.mj_mat2quat(geometry.frame_matrices(R0, d.site_xmat[sid].reshape(3, 3)))
             if quat[0] < 0:
                 quat = -quat
             parts += [pos, quat]

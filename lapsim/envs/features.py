@@ -331,13 +331,6 @@ class PinTransferProgress(TaskProgress):
         hi = [MAX_DISTANCE, 1.0, 1.0] * len(self.pins) + [MAX_DISTANCE]
         return lo, hi
 
-    def _to_task(self, p: np.ndarray) -> np.ndarray:
-        d = self.scene.data
-        if self.task_site is None:
-            return np.array(p, dtype=float)
-        R = d.site_xmat[self.task_site].reshape(3, 3)
-        return R.T @ (p - d.site_xpos[self.task_site])
-
     def _evaluate(self):
         d = self.scene.data
         errors = self.task.pin_errors(self.scene)
@@ -345,7 +338,7 @@ class PinTransferProgress(TaskProgress):
         feats, placed, held = [], [], []
         foot = []
         for k, pin in enumerate(self.pins):
-            p = self._to_task(d.xpos[self.pin_body[k]])
+            p = self.scene.to_task(d.xpos[self.pin_body[k]])
             foot.append(p)
             is_held = self.grip_name[k] in held_names
             is_placed = errors[pin] <= self.radius

@@ -45,8 +45,9 @@ import numpy as np
 
 from lapsim.envs.policies import OraclePolicy, _unwrapped
 from lapsim.errors import LapsimError
+from lapsim.sim.robots import JAW_JOINTS
 
-_GRIPPERS = ("handle", "jaw")
+_GRIPPERS = JAW_JOINTS
 
 
 class _ArmGuide:

@@ -25,7 +25,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from lapsim import __version__
+from lapsim import __version__, geometry
 from lapsim.demos import (
     MANIFEST_NAME,
     Demonstration,
@@ -309,50 +309,13 @@ class _Table:
 
 
 # --------------------------------------------------------------------------------------------------
-# rotations (numpy)
-
-def _matrix_to_quat(R: np.ndarray) -> np.ndarray:
-    """Rotation matrices (N, 3, 3) to unit quaternions (N, 4) wxyz, by the largest-diagonal method."""
-    q = np.empty(R.shape[:-2] + (4,))
-    tr = np.trace(R, axis1=-2, axis2=-1)
-    diag = np.stack([tr, R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]], axis=-1)
-    k = np.argmax(diag, axis=-1)
-    for n in range(R.shape[0]):
-        r = R[n]
-        if k[n] == 0:
-            s = 2.0 * math.sqrt(max(1.0 + tr[n], 0.0))
-            q[n] = (0.25 * s, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s)
-        elif k[n] == 1:
-            s = 2.0 * math.sqrt(max(1.0 + r[0, 0] - r[1, 1] - r[2, 2], 0.0))
-            q[n] = ((r[2, 1] - r[1, 2]) / s, 0.25 * s, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s)
-        elif k[n] == 2:
-            s = 2.0 * math.sqrt(max(1.0 + r[1, 1] - r[0, 0] - r[2, 2], 0.0))
-            q[n] = ((r[0, 2] - r[2, 0]) / s, (r[0, 1] + r[1, 0]) / s, 0.25 * s, (r[1, 2] + r[2, 1]) / s)
-        else:
-            s = 2.0 * math.sqrt(max(1.0 + r[2, 2] - r[0, 0] - r[1, 1], 0.0))
-            q[n] = ((r[1, 0] - r[0, 1]) / s, (r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, 0.25 * s)
-    q /= np.linalg.norm(q, axis=-1, keepdims=True)
-    return q
-
-
-def _orthonormalise(R: np.ndarray) -> np.ndarray:
-    U, _, Vt = np.linalg.svd(R)
-    return U @ Vt
-
-
-def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    aw, ax, ay, az = np.moveaxis(a, -1, 0)
-    bw, bx, by, bz = np.moveaxis(b, -1, 0)
-    return np.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], axis=-1)
-
+# rotations (lapsim.geometry)
 
 def angular_velocity(t: np.ndarray, q: np.ndarray) -> np.ndarray:
     """World-frame angular velocity (T, 3) of a continuous unit-quaternion path (T, 4) wxyz:
     ω = 2 (dq/dt ⊗ q*)_xyz, dq/dt by second-order finite differences."""
     dq = np.gradient(q, t, axis=0)
-    conj = q * np.array([1.0, -1.0, -1.0, -1.0])
-    return 2.0 * _quat_mul(dq, conj)[..., 1:]
+    return 2.0 * geometry.multiply(dq, geometry.conjugate(q))[..., 1:]
 
 
 def _orientation_quats(table: _Table, spec: dict, field: str, mapping: Path) -> np.ndarray:
@@ -383,7 +346,7 @@ def _orientation_quats(table: _Table, spec: dict, field: str, mapping: Path) -> 
             raise LapsimError(f"{table.path}: data row {i + 1}, columns {spec['columns'][0]}..{spec['columns'][-1]} "
                               f"({field}): the rotation matrix is {why}")
         if R.size:
-            q[ok] = _matrix_to_quat(_orthonormalise(R))
+            q[ok] = geometry.from_matrix_diagonal(geometry.orthonormalize(R))
     # one hemisphere along the path (q and -q are the same rotation), so gaps and differences are smooth
     prev = None
     for i in np.flatnonzero(ok):

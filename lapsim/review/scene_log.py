@@ -37,6 +37,7 @@ from typing import Any, Iterable, Mapping, Sequence
 import mujoco
 import numpy as np
 
+from lapsim import geometry
 from lapsim.errors import LapsimError
 from lapsim.review.recording import set_time, time_columns
 
@@ -69,15 +70,8 @@ def body_entity(root: str, body_name: str) -> str:
     return f"{root}/{rr.escape_entity_path_part(body_name)}"
 
 
-def quat_xyzw(wxyz: np.ndarray) -> np.ndarray:
-    q = np.asarray(wxyz, dtype=np.float64)
-    return np.concatenate([q[..., 1:4], q[..., 0:1]], axis=-1)
-
-
-def _rotmat(wxyz: np.ndarray) -> np.ndarray:
-    m = np.zeros(9)
-    mujoco.mju_quat2Mat(m, np.asarray(wxyz, dtype=np.float64))
-    return m.reshape(3, 3)
+#: (w, x, y, z) -> rerun's (x, y, z, w)
+quat_xyzw = geometry.to_xyzw
 
 
 def _rgba8(rgba: np.ndarray) -> np.ndarray:
@@ -183,7 +177,7 @@ def _collect_geometry(m: mujoco.MjModel, groups: Sequence[int]) -> dict[int, _Bo
         size = np.array(m.geom_size[g], dtype=np.float64)
         pos = np.array(m.geom_pos[g], dtype=np.float64)
         quat = np.array(m.geom_quat[g], dtype=np.float64)
-        R = _rotmat(quat)
+        R = geometry.mj_quat2mat(quat)
         col = _rgba8(rgba)
         translucent = rgba[3] < 0.999
         fill = "TransparentFillMajorWireframe" if translucent else "Solid"
@@ -419,8 +413,7 @@ def log_task_frame(rec, scene, entity: str = "world/task", axis_length: float = 
         rec.log(entity, rr.Transform3D(translation=[0.0, 0.0, 0.0]), static=True)
     else:
         s = int(scene.task_site)
-        q = np.zeros(4)
-        mujoco.mju_mat2Quat(q, np.array(scene.data.site_xmat[s], dtype=np.float64))
+        q = geometry.mj_mat2quat(np.array(scene.data.site_xmat[s], dtype=np.float64))
         rec.log(entity, rr.Transform3D(translation=scene.data.site_xpos[s], quaternion=quat_xyzw(q)), static=True)
     rec.log(f"{entity}/axes", rr.Arrows3D(vectors=np.eye(3) * axis_length,
                                           colors=[(220, 40, 40), (40, 200, 40), (40, 80, 230)]), static=True)

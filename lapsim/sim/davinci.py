@@ -17,13 +17,14 @@ import mujoco
 
 from lapsim.errors import LapsimError
 from lapsim.sim.models import models_dir  # noqa: F401  (re-exported)
+from lapsim.sim.robots import ROBOTS, TASK_SITE
 
-ARMS: tuple[str, ...] = ("psm1", "psm2")
-JOINTS: tuple[str, ...] = ("outer_yaw", "outer_pitch", "insertion", "roll", "wrist_pitch", "wrist_yaw", "jaw")
-SITES: tuple[str, ...] = ("rcm", "shaft", "tip", "grasp")
-BODIES: tuple[str, ...] = ("tool", "jaw")
+ARMS: tuple[str, ...] = ROBOTS["davinci"].arms  # the robot table, lapsim.sim.robots
+JOINTS: tuple[str, ...] = ROBOTS["davinci"].joints
+SITES: tuple[str, ...] = ROBOTS["davinci"].sites
+BODIES: tuple[str, ...] = ROBOTS["davinci"].bodies
 CAMERA = "endoscope"
-TASK_FRAME = "task"
+TASK_FRAME = TASK_SITE
 NEUTRAL_KEY = "neutral"
 
 #: Neutral joint vector of one arm, in :data:`JOINTS` order (outer joints centred, mid insertion,

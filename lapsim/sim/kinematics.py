@@ -19,10 +19,12 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from lapsim import geometry
 from lapsim.errors import LapsimError
+from lapsim.sim.robots import JAW_JOINTS
 
 #: Joints that open and close the instrument: never used by the IK.
-GRIPPER_JOINTS: tuple[str, ...] = ("jaw", "handle")
+GRIPPER_JOINTS: tuple[str, ...] = JAW_JOINTS
 
 _HINGE = int(mujoco.mjtJoint.mjJNT_HINGE)
 _SLIDE = int(mujoco.mjtJoint.mjJNT_SLIDE)
@@ -88,18 +90,6 @@ def arm_joint_ids(model: mujoco.MjModel, arm: str, include_gripper: bool = False
     return ids
 
 
-def _mat2quat(mat: np.ndarray) -> np.ndarray:
-    quat = np.empty(4)
-    mujoco.mju_mat2Quat(quat, np.ascontiguousarray(mat, dtype=float).reshape(9))
-    return quat
-
-
-def _quat2mat(quat: np.ndarray) -> np.ndarray:
-    mat = np.empty(9)
-    mujoco.mju_quat2Mat(mat, np.asarray(quat, dtype=float))
-    return mat.reshape(3, 3)
-
-
 def site_pose(
     model: mujoco.MjModel, data: mujoco.MjData, site: str, frame_site: str | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -114,9 +104,9 @@ def site_pose(
     if frame_site is not None:
         fid = site_id(model, frame_site)
         fmat = data.site_xmat[fid].reshape(3, 3)
-        pos = fmat.T @ (pos - data.site_xpos[fid])
-        mat = fmat.T @ mat
-    return pos, _mat2quat(mat)
+        pos = geometry.frame_points(data.site_xpos[fid], fmat, pos)
+        mat = geometry.frame_matrices(fmat, mat)
+    return pos, geometry.mj_mat2quat(mat)
 
 
 def tip_pose(
@@ -334,7 +324,7 @@ class ArmIK:
             )
         d.qpos[:] = data.qpos if data is not None else self.model.qpos0
         self._set_q(q_start)
-        p_t, r_t = p, (_quat2mat(quat) if quat is not None else None)
+        p_t, r_t = p, (geometry.mj_quat2mat(quat) if quat is not None else None)
         if self._fid >= 0:  # express the target in the world frame
             fpos = d.site_xpos[self._fid].copy()
             fmat = d.site_xmat[self._fid].reshape(3, 3).copy()

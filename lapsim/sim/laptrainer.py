@@ -27,10 +27,11 @@ import mujoco
 
 from lapsim.errors import LapsimError
 from lapsim.sim.models import models_dir  # noqa: F401  (re-exported)
+from lapsim.sim.robots import ROBOTS
 
 TOOLS: tuple[str, ...] = ("grasper", "scissors", "clip_applier")
-ARMS: tuple[str, ...] = ("left", "right")
-JOINTS: tuple[str, ...] = ("pitch", "yaw", "insertion", "roll", "handle")
+ARMS: tuple[str, ...] = ROBOTS["laptrainer"].arms  # the robot table, lapsim.sim.robots
+JOINTS: tuple[str, ...] = ROBOTS["laptrainer"].joints
 
 #: The classes a tool file's geoms may use; same names in laptrainer.xml carry the contact properties.
 TOOL_GEOM_CLASSES: tuple[str, ...] = ("jaw", "jaw_visual")

@@ -44,6 +44,7 @@ from typing import Sequence
 import mujoco
 import numpy as np
 
+from lapsim import geometry
 from lapsim.errors import LapsimError
 
 PIN_NAMES = ("pin1", "pin2", "pin3")
@@ -65,22 +66,6 @@ _SPH = mujoco.mjtGeom.mjGEOM_SPHERE
 
 
 # --------------------------------------------------------------------------- frames
-def _yaw_quat(yaw: float) -> np.ndarray:
-    return np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])
-
-
-def _quat_mul(a: Sequence[float], b: Sequence[float]) -> np.ndarray:
-    out = np.zeros(4)
-    mujoco.mju_mulQuat(out, np.asarray(a, float), np.asarray(b, float))
-    return out
-
-
-def _rot(q: Sequence[float], v: Sequence[float]) -> np.ndarray:
-    out = np.zeros(3)
-    mujoco.mju_rotVecQuat(out, np.asarray(v, float), np.asarray(q, float))
-    return out
-
-
 @dataclass(frozen=True)
 class TaskFrame:
     """World pose of the task frame: position (m) and unit quaternion (w, x, y, z)."""
@@ -90,11 +75,11 @@ class TaskFrame:
 
     def point(self, p: Sequence[float]) -> np.ndarray:
         """A task-frame point in world coordinates."""
-        return np.asarray(self.pos, float) + _rot(self.quat, p)
+        return np.asarray(self.pos, float) + geometry.mj_rotvecquat(self.quat, p)
 
     def orientation(self, q: Sequence[float]) -> np.ndarray:
         """A task-frame orientation (quaternion) in world coordinates."""
-        return _quat_mul(self.quat, q)
+        return geometry.mj_mulquat(self.quat, q)
 
     @classmethod
     def from_site(cls, spec: mujoco.MjSpec, site: str = "task") -> "TaskFrame":
@@ -105,13 +90,12 @@ class TaskFrame:
         data = mujoco.MjData(model)
         mujoco.mj_kinematics(model, data)
         sid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, site)
-        q = np.zeros(4)
-        mujoco.mju_mat2Quat(q, data.site_xmat[sid])
+        q = geometry.mj_mat2quat(data.site_xmat[sid])
         return cls(tuple(float(x) for x in data.site_xpos[sid]), tuple(float(x) for x in q))
 
 
 def _static_body(spec: mujoco.MjSpec, name: str, frame: TaskFrame, pos: Sequence[float], yaw: float):
-    return spec.worldbody.add_body(name=name, pos=frame.point(pos), quat=frame.orientation(_yaw_quat(yaw)))
+    return spec.worldbody.add_body(name=name, pos=frame.point(pos), quat=frame.orientation(geometry.z_rotation_quat(yaw)))
 
 
 def _visual(body, **kw):
@@ -219,7 +203,7 @@ def add_pin_pod(spec: mujoco.MjSpec, frame: TaskFrame = TaskFrame(), *, prefix: 
         xy = pod_xy(u, v)
         p = np.array([xy[0], xy[1], top])
         body = spec.worldbody.add_body(name=f"{prefix}/{name}", pos=frame.point(p),
-                                       quat=frame.orientation(_yaw_quat(yaw)))
+                                       quat=frame.orientation(geometry.z_rotation_quat(yaw)))
         body.add_freejoint(name=f"{prefix}/{name}")
         rgba = list(_PIN_RGBA[k])
         common = dict(contype=BIT_DEFAULT, conaffinity=BIT_DEFAULT, density=1000.0, friction=[0.8, 0.01, 0.001],
@@ -365,7 +349,7 @@ class NeedleLayout:
 
     def initial_point(self, phi: float) -> np.ndarray:
         """The point at angle ``phi`` of the arc in the task frame, the needle at its initial pose."""
-        return self.pos + _rot(self.quat, self.local_point(phi))
+        return self.pos + geometry.mj_rotvecquat(self.quat, self.local_point(phi))
 
     def as_dict(self) -> dict:
         return {"body": self.body, "tip_site": self.tip_site, "tail_site": self.tail_site,
@@ -393,8 +377,7 @@ def needle_park_pose(layout: "SuturePadLayout", radius: float = 0.011, arc: floa
     ex = math.cos(beta) * across + math.sin(beta) * normal
     ey = -math.sin(beta) * across + math.cos(beta) * normal
     ez = np.cross(ex, ey)
-    q = np.zeros(4)
-    mujoco.mju_mat2Quat(q, np.stack([ex, ey, ez], axis=1).reshape(-1))
+    q = geometry.mj_mat2quat(np.stack([ex, ey, ez], axis=1))
     tip_offset = radius * (math.cos(tip_angle) * across + math.sin(tip_angle) * normal)
     centre = np.array([park[0], park[1], layout.surface_z - depth]) - tip_offset
     return centre, q
@@ -480,7 +463,7 @@ def add_thread(spec: mujoco.MjSpec, frame: TaskFrame, *, path: Sequence[Sequence
     _visual(anchor_body, type=_SPH, size=[radius * 2.5, 0, 0], rgba=[0.1, 0.1, 0.1, 1])
     names = [anchor_body.name]
     m_v = mass / (n_segments - 1)
-    axes = [_rot(frame.quat, e) for e in np.eye(3)]
+    axes = [geometry.mj_rotvecquat(frame.quat, e) for e in np.eye(3)]
     for k in range(1, n_segments):
         b = spec.worldbody.add_body(name=f"{prefix}/v{k}", pos=frame.point(pts[k]))
         for j, ax in enumerate(axes):

@@ -40,7 +40,9 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from lapsim import geometry
 from lapsim.errors import LapsimError
+from lapsim.sim.robots import ROBOTS
 from lapsim.sim.scenespec import Event
 from lapsim.sim.tissue import DuctHandles
 
@@ -67,13 +69,8 @@ def _can_rotate(model: mujoco.MjModel, body: int) -> bool:
 
 def relative_pose(data: mujoco.MjData, body1: int, body2: int) -> tuple[np.ndarray, np.ndarray]:
     """Pose of body2 in body1's frame: (position, quaternion q1^-1 q2), the weld ``relpose`` layout."""
-    rot1 = data.xmat[body1].reshape(3, 3)
-    pos = rot1.T @ (data.xpos[body2] - data.xpos[body1])
-    q1 = np.empty(4)
-    mujoco.mju_negQuat(q1, data.xquat[body1])
-    quat = np.empty(4)
-    mujoco.mju_mulQuat(quat, q1, data.xquat[body2])
-    return pos, quat
+    pos = geometry.frame_points(data.xpos[body1], data.xmat[body1].reshape(3, 3), data.xpos[body2])
+    return pos, geometry.mj_mulquat(geometry.mj_negquat(data.xquat[body1]), data.xquat[body2])
 
 
 def switch_on_weld(model: mujoco.MjModel, data: mujoco.MjData, eq: int, pos, quat, torquescale: float) -> None:
@@ -97,7 +94,7 @@ class JawNames:
     @staticmethod
     def of(arm: str, jaw_joint: str | None = None, holder_body: str | None = None,
            grasp_site: str | None = None) -> "JawNames":
-        return JawNames(arm, jaw_joint or f"{arm}/handle", holder_body or f"{arm}/tool",
+        return JawNames(arm, jaw_joint or f"{arm}/{ROBOTS['laptrainer'].jaw_joint}", holder_body or f"{arm}/tool",
                         grasp_site or f"{arm}/grasp")
 
 
@@ -384,8 +381,7 @@ class ClipProxy:
     def reset(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
         """Every clip back between the jaws (carried), only the first visible."""
         data.eq_active[self.attach_ids.ravel()] = 0
-        quat = np.empty(4)
-        mujoco.mju_mat2Quat(quat, data.site_xmat[self.jaw.site])
+        quat = geometry.mj_mat2quat(data.site_xmat[self.jaw.site])
         for c in range(len(self.clip_ids)):
             a = self.qadr[c]
             data.qpos[a:a + 3] = data.site_xpos[self.jaw.site]
@@ -427,12 +423,8 @@ class ClipProxy:
         a = self.qadr[c]
         data.qpos[a:a + 3] = where
         data.qvel[self.dadr[c]:self.dadr[c] + 6] = 0.0
-        rot_v = data.xmat[vbody].reshape(3, 3)
-        pos = rot_v.T @ (where - data.xpos[vbody])
-        qv = np.empty(4)
-        mujoco.mju_negQuat(qv, data.xquat[vbody])
-        quat = np.empty(4)
-        mujoco.mju_mulQuat(quat, qv, data.qpos[a + 3:a + 7])
+        pos = geometry.frame_points(data.xpos[vbody], data.xmat[vbody].reshape(3, 3), where)
+        quat = geometry.mj_mulquat(geometry.mj_negquat(data.xquat[vbody]), data.qpos[a + 3:a + 7])
         data.eq_active[self.carry_ids[c]] = 0
         switch_on_weld(model, data, int(self.attach_ids[c, vertex]), pos, quat, 1.0)
         h = self.spec.duct

@@ -19,6 +19,7 @@ import numpy as np
 from lapsim import geometry
 from lapsim.errors import LapsimError, SimulationUnstable
 from lapsim.sim import scenes as _scenes
+from lapsim.sim.robots import JAW_JOINTS
 from lapsim.sim.scenespec import Event, SceneSpec
 
 _WARNING_NAMES = {int(v): k for k, v in mujoco.mjtWarning.__members__.items() if k != "mjNWARNING"}
@@ -168,7 +169,7 @@ class Scene:
     def jaw(self, arm: str) -> float:
         """The jaw opening angle of this arm's instrument (rad; 0 = closed)."""
         names = self.joint_names[self._arm(arm)]
-        jaw = "handle" if "handle" in names else "jaw"
+        jaw = next(j for j in JAW_JOINTS if j in names)
         return float(self.data.qpos[self._qadr[arm][names.index(jaw)]])
 
     def targets(self, arm: str) -> np.ndarray:
@@ -346,11 +347,7 @@ class Scene:
             self._prop_bodies = {k: mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, b)
                                  for k, b in props.items()}
         d = self.data
-        if self.task_site is not None:
-            R = d.site_xmat[self.task_site].reshape(3, 3)
-            o = d.site_xpos[self.task_site]
-        else:
-            R, o = np.eye(3), np.zeros(3)
+        o, R = self.task_frame()
 
         def local(p):
             return (np.asarray(p) - o) @ R
@@ -366,8 +363,7 @@ class Scene:
         for key, bid in self._prop_bodies.items():
             if bid < 0:
                 continue
-            q = np.empty(4)
-            mujoco.mju_mat2Quat(q, (R.T @ d.xmat[bid].reshape(3, 3)).reshape(9))
+            q = geometry.mj_mat2quat(geometry.frame_matrices(R, d.xmat[bid].reshape(3, 3)))
             out[key] = {"position": local(d.xpos[bid]), "quat": q}
         return out
 

@@ -37,6 +37,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from lapsim import geometry
 from lapsim.errors import LapsimError
 
 TISSUE_CONTYPE = 2
@@ -47,12 +48,6 @@ _MEMBRANE_RGBA = (0.45, 0.62, 0.32, 1.0)
 
 
 # --------------------------------------------------------------------------------------------- helpers
-def _quat_to_mat(q) -> np.ndarray:
-    mat = np.zeros(9)
-    mujoco.mju_quat2Mat(mat, np.asarray(q, dtype=float))
-    return mat.reshape(3, 3)
-
-
 def body_world_pose(spec: mujoco.MjSpec, body_name: str) -> tuple[np.ndarray, np.ndarray]:
     """World position and rotation matrix of a spec body at its reference pose (walks the parents).
 
@@ -70,7 +65,7 @@ def body_world_pose(spec: mujoco.MjSpec, body_name: str) -> tuple[np.ndarray, np
     for b in reversed(chain):
         pos = pos + rot @ np.asarray(b.pos, dtype=float)
         q = np.asarray(b.quat, dtype=float)
-        rot = rot @ _quat_to_mat(q / np.linalg.norm(q))
+        rot = rot @ geometry.mj_quat2mat(q / np.linalg.norm(q))
     return pos, rot
 
 
@@ -271,7 +266,7 @@ def add_duct(spec: mujoco.MjSpec, name: str, start, end, *, anchor_a: str = "wor
         bpos, brot = body_world_pose(spec, body_name)
         body = spec.worldbody if body_name == "world" else spec.body(body_name)
         site_name = f"{name}/anchor_{which}"
-        body.add_site(name=site_name, pos=list(brot.T @ (p - bpos)), size=[radius * 0.5, 0, 0], group=5)
+        body.add_site(name=site_name, pos=list(geometry.frame_points(bpos, brot, p)), size=[radius * 0.5, 0, 0], group=5)
         anchor_sites.append(site_name)
     vmass = mass / n_vertices
     vertex_names = []
@@ -374,7 +369,7 @@ def add_membrane(spec: mujoco.MjSpec, name: str, origin, u_axis, v_axis, size=(0
             p = origin + u * size[0] * i / (nu - 1) + v * size[1] * j / (nv - 1)
             vname = f"{name}/v{i}_{j}"
             if is_pinned[j][i]:
-                anchor.add_body(name=vname, pos=list(brot.T @ (p - bpos)))
+                anchor.add_body(name=vname, pos=list(geometry.frame_points(bpos, brot, p)))
                 fixed.append(vname)
             else:
                 _add_vertex_body(spec, vname, p, vmass, 0.0, armature_ratio * vmass, thickness * 0.5, rgba,

@@ -81,10 +81,7 @@ def _shaft_dir(scene: Scene, arm: str) -> np.ndarray:
     import mujoco
 
     sid = mujoco.mj_name2id(scene.model, mujoco.mjtObj.mjOBJ_SITE, f"{arm}/shaft")
-    z = scene.data.site_xmat[sid].reshape(3, 3)[:, 2]
-    if scene.task_site is not None:
-        z = scene.data.site_xmat[scene.task_site].reshape(3, 3).T @ z
-    return z
+    return scene.to_task_vec(scene.data.site_xmat[sid].reshape(3, 3)[:, 2])
 
 
 def tip_velocity(scene: Scene, arm: str) -> tuple[np.ndarray, np.ndarray]:
@@ -94,11 +91,7 @@ def tip_velocity(scene: Scene, arm: str) -> tuple[np.ndarray, np.ndarray]:
     sid = mujoco.mj_name2id(scene.model, mujoco.mjtObj.mjOBJ_SITE, f"{arm}/tip")
     v = np.zeros(6)
     mujoco.mj_objectVelocity(scene.model, scene.data, mujoco.mjtObj.mjOBJ_SITE, sid, v, 0)
-    ang, lin = v[:3], v[3:]
-    if scene.task_site is not None:
-        R = scene.data.site_xmat[scene.task_site].reshape(3, 3)
-        ang, lin = R.T @ ang, R.T @ lin
-    return lin, ang
+    return scene.to_task_vec(v[3:]), scene.to_task_vec(v[:3])
 
 
 class Sampler:

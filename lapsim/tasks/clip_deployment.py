@@ -25,7 +25,7 @@ from lapsim.sim.scene import Scene
 from lapsim.tasks.base import Command, Subtask, Task
 from lapsim.tasks.motion import OracleFailure, Script
 from lapsim.tasks.tissue_division import (Instrument, across, arc_of_point, close_in, duct_points, find_proxy, move,
-                                          point_at_arc, to_task, wrap_near)
+                                          point_at_arc, wrap_near)
 
 
 def clip_positions(scene: Scene) -> list[tuple[str, float, float, bool]]:
@@ -42,7 +42,7 @@ def clip_positions(scene: Scene) -> list[tuple[str, float, float, bool]]:
         body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, clip)
         welds = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_EQUALITY, f"{clip}/on:{v}") for v in handles.vertex_bodies]
         attached = any(w >= 0 and bool(d.eq_active[w]) for w in welds)
-        arc, dist = arc_of_point(pts, handles.rest_lengths, to_task(scene, d.xpos[body]))
+        arc, dist = arc_of_point(pts, handles.rest_lengths, scene.to_task(d.xpos[body]))
         out.append((clip, arc / handles.length, dist, attached))
     return out
 
@@ -109,7 +109,7 @@ class ClipDeployment(Task):
 
         def wall_points() -> np.ndarray:
             P = membrane.vertex_positions(scene.data)
-            return np.array([to_task(scene, p) for p in P.reshape(-1, 3)]).reshape(P.shape)
+            return np.array([scene.to_task(p) for p in P.reshape(-1, 3)]).reshape(P.shape)
 
         def grasp_pose(offset=np.zeros(3)):
             P = wall_points()

@@ -28,13 +28,15 @@ import mujoco
 import numpy as np
 from scipy.interpolate import CubicSpline
 
+from lapsim import geometry
 from lapsim.errors import LapsimError
 from lapsim.operators.subjects import Operator
 from lapsim.sim.kinematics import ArmIK
+from lapsim.sim.robots import JAW_JOINTS
 from lapsim.sim.scene import Scene
 from lapsim.tasks.base import Command
 
-GRIPPERS = ("handle", "jaw")
+GRIPPERS = JAW_JOINTS
 
 
 class OracleFailure(LapsimError):
@@ -44,20 +46,6 @@ class OracleFailure(LapsimError):
 def min_jerk(s):
     s = np.clip(s, 0.0, 1.0)
     return s * s * s * (10.0 + s * (-15.0 + 6.0 * s))
-
-
-def quat_slerp(q0, q1, u: float) -> np.ndarray:
-    """Spherical linear interpolation of unit quaternions (w, x, y, z), the short way round."""
-    q0 = np.asarray(q0, dtype=float) / np.linalg.norm(q0)
-    q1 = np.asarray(q1, dtype=float) / np.linalg.norm(q1)
-    dot = float(q0 @ q1)
-    if dot < 0.0:
-        q1, dot = -q1, -dot
-    if dot > 0.9995:
-        q = q0 + u * (q1 - q0)
-        return q / np.linalg.norm(q)
-    theta = np.arccos(min(1.0, dot))
-    return (np.sin((1.0 - u) * theta) * q0 + np.sin(u * theta) * q1) / np.sin(theta)
 
 
 class Script:
@@ -99,8 +87,7 @@ class Script:
         ik._set_q(self.q[arm][self._map[arm]])
         pos = ik._data.site_xpos[ik._sid]
         if ik._fid >= 0:
-            R = ik._data.site_xmat[ik._fid].reshape(3, 3)
-            pos = R.T @ (pos - ik._data.site_xpos[ik._fid])
+            pos = geometry.frame_points(ik._data.site_xpos[ik._fid], ik._data.site_xmat[ik._fid].reshape(3, 3), pos)
         return pos.copy()
 
     def commanded_pose(self, arm: str) -> tuple[np.ndarray, np.ndarray]:
@@ -114,15 +101,12 @@ class Script:
         ik._data.qpos[:] = self.scene.data.qpos
         ik._set_q(np.asarray(q, dtype=float)[self._map[arm]])
         pos = ik._data.site_xpos[ik._sid]
-        if ik._fid >= 0:
-            R_f = ik._data.site_xmat[ik._fid].reshape(3, 3)
-            pos = R_f.T @ (pos - ik._data.site_xpos[ik._fid])
         R = ik._data.site_xmat[ik._sid].reshape(3, 3)
-        if ik._fid >= 0:
-            R = ik._data.site_xmat[ik._fid].reshape(3, 3).T @ R
-        quat = np.empty(4)
-        mujoco.mju_mat2Quat(quat, np.ascontiguousarray(R).reshape(9))
-        return pos.copy(), quat
+        if ik._fid >= 0:  # the IK's own data, not the scene's: the frame conversion by hand
+            R_f = ik._data.site_xmat[ik._fid].reshape(3, 3)
+            pos = geometry.frame_points(ik._data.site_xpos[ik._fid], R_f, pos)
+            R = geometry.frame_matrices(R_f, R)
+        return pos.copy(), geometry.mj_mat2quat(R)
 
     def solve(self, arm: str, pos, quat=None, q0=None) -> np.ndarray:
         """Full joint-target vector of ``arm`` (its jaw unchanged) that puts the tip at ``pos``."""
@@ -150,8 +134,7 @@ class Script:
             m, d = self.scene.model, self.scene.data
             mujoco.mj_jacSite(m, d, self._jac, None, self._tip[arm])
             J = self._jac[:, self.scene._dadr[arm][self._map[arm]]]
-            if self.scene.task_site is not None:  # the amplitude is in the task frame
-                J = d.site_xmat[self.scene.task_site].reshape(3, 3).T @ J
+            J = self.scene.to_task_mat(J)  # the amplitude is in the task frame
             # minimum-norm joint offset by damped least squares (a 3x3 solve)
             P = J.T @ np.linalg.inv(J @ J.T + 1e-8 * np.eye(3))
             entry = [self.TREMOR_REFRESH, P]
@@ -245,7 +228,7 @@ class Script:
                     quat_via = self.pose_of(arm, q_blend)[1]
                     q_via = self.solve(arm, p, quat_via, q0=q_blend[self._map[arm]])
                 else:
-                    quat_via = None if quat_goal is None else quat_slerp(quat0, quat_goal, float(u))
+                    quat_via = None if quat_goal is None else geometry.slerp_nlerp(quat0, quat_goal, float(u))
                     q_via = self.solve(arm, p, quat_via, q0=q_prev[self._map[arm]])
                 qs.append(q_via)
                 q_prev = q_via

@@ -25,9 +25,9 @@ from __future__ import annotations
 
 from typing import Iterator
 
-import mujoco
 import numpy as np
 
+from lapsim import geometry
 from lapsim.errors import LapsimError
 from lapsim.operators.subjects import Operator
 from lapsim.sim.proxies import GraspProxy
@@ -39,25 +39,6 @@ UP = np.array([0.0, 0.0, 1.0])
 
 
 # ------------------------------------------------------------------------------------ frame helpers
-def mat_to_quat(R: np.ndarray) -> np.ndarray:
-    q = np.empty(4)
-    mujoco.mju_mat2Quat(q, np.ascontiguousarray(R, dtype=float).reshape(9))
-    return q
-
-
-def quat_to_mat(q) -> np.ndarray:
-    R = np.empty(9)
-    mujoco.mju_quat2Mat(R, np.asarray(q, dtype=float))
-    return R.reshape(3, 3)
-
-
-def rot_axis(axis, angle: float) -> np.ndarray:
-    """Rotation matrix about a unit ``axis`` by ``angle`` (Rodrigues)."""
-    a = np.asarray(axis, dtype=float)
-    a = a / np.linalg.norm(a)
-    K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
-    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
-
 
 def align(u, v) -> np.ndarray:
     """The smallest rotation taking unit vector ``u`` onto unit vector ``v``."""
@@ -67,26 +48,13 @@ def align(u, v) -> np.ndarray:
     s = float(np.linalg.norm(axis))
     if s < 1e-12:
         return np.eye(3)
-    return rot_axis(axis / s, float(np.arctan2(s, float(u @ v))))
-
-
-def body_pose(scene: Scene, body: str) -> tuple[np.ndarray, np.ndarray]:
-    """Position and rotation matrix of a body in the task frame, from the physics state."""
-    m, d = scene.model, scene.data
-    b = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, body)
-    if b < 0:
-        raise LapsimError(f"scene {scene.name!r}: no body {body!r}")
-    p, R = d.xpos[b], d.xmat[b].reshape(3, 3)
-    if scene.task_site is not None:
-        Rt = d.site_xmat[scene.task_site].reshape(3, 3)
-        return Rt.T @ (p - d.site_xpos[scene.task_site]), Rt.T @ R
-    return p.copy(), R.copy()
+    return geometry.axis_angle_matrix(axis / s, float(np.arctan2(s, float(u @ v))))
 
 
 def tip_frame(scene: Scene, arm: str) -> tuple[np.ndarray, np.ndarray]:
     """Actual tip position and rotation matrix (task frame)."""
     p, q = scene.tip_pose(arm)
-    return p, quat_to_mat(q)
+    return p, geometry.mj_quat2mat(q)
 
 
 def grasp_proxy(scene: Scene, arm: str) -> GraspProxy:
@@ -149,7 +117,7 @@ class PinTransfer(Task):
         out = {}
         held = {p.held for p in scene.proxies if isinstance(p, GraspProxy)}
         for pin in PINS:
-            pos, R = body_pose(scene, t["pin_bodies"][pin])
+            pos, R = scene.body_pose(t["pin_bodies"][pin], matrix=True)
             target = np.asarray(t["targets"][t["pin_goal"][pin]])
             upright = float(R[:, 2] @ UP) >= np.cos(np.deg2rad(15.0))
             on_face = abs(float(pos[2]) - t["surface_z"]) <= 0.002
@@ -171,14 +139,14 @@ class PinTransfer(Task):
         h = np.asarray(point, float) - rcm
         h[2] = 0.0
         h /= np.linalg.norm(h)
-        h = rot_axis(UP, float(angles[1])) @ h
+        h = geometry.axis_angle_matrix(UP, float(angles[1])) @ h
         pitch = PITCH + float(angles[0])
         z = np.cos(pitch) * h - np.sin(pitch) * UP
         y = np.cross(z, UP)  # horizontal, to the right of the heading: the fixed jaw on the left
         y /= np.linalg.norm(y)
         x = np.cross(y, z)
         R = np.stack([x, y, z], axis=1)
-        return rot_axis(z, float(angles[2])) @ R
+        return geometry.axis_angle_matrix(z, float(angles[2])) @ R
 
     # ------------------------------------------------------------------ oracle
     def oracle(self, scene: Scene, operator: Operator) -> Iterator[Command]:
@@ -203,9 +171,9 @@ class PinTransfer(Task):
         proxy = grasp_proxy(scene, arm)
         yield from sc.hesitate(label)
         for attempt in range(MAX_ATTEMPTS):
-            g, _ = body_pose(scene, grip_body)  # where the pin really is, now
+            g, _ = scene.body_pose(grip_body, matrix=True)  # where the pin really is, now
             R = self.grip_rotation(scene, g, op.approach_angles() * 0.6)
-            quat = mat_to_quat(R)
+            quat = geometry.mj_mat2quat(R)
             goal = g - R @ np.array([0.0, PIN_Y_IN_TIP, 0.0])
             pre = goal - APPROACH_BACK * R[:, 2] + APPROACH_UP * UP
             if scene.jaw(arm) < 0.8 * JAW_OPEN:
@@ -235,7 +203,7 @@ class PinTransfer(Task):
     def _hang(self, scene: Scene, pin: str) -> tuple[np.ndarray, np.ndarray]:
         """How the held pin hangs in the jaws: its foot centre and its axis in the tip frame."""
         p_tip, R_tip = tip_frame(scene, self.arm)
-        p_pin, R_pin = body_pose(scene, scene.spec.tissue["pin_bodies"][pin])
+        p_pin, R_pin = scene.body_pose(scene.spec.tissue["pin_bodies"][pin], matrix=True)
         return R_tip.T @ (p_pin - p_tip), R_tip.T @ R_pin[:, 2]
 
     def _place_pose(self, scene: Scene, pin: str, target: str, height: float) -> tuple[np.ndarray, np.ndarray]:
@@ -246,7 +214,7 @@ class PinTransfer(Task):
         R = self.grip_rotation(scene, p_target)
         R = align(R @ axis, UP) @ R  # stand the pin upright, however it hangs
         pos = p_target + height * UP - R @ foot
-        return pos, mat_to_quat(R)
+        return pos, geometry.mj_mat2quat(R)
 
     def _transport(self, sc: Script, scene: Scene, pin: str, target: str, label: int) -> Iterator[Command]:
         sc.automatic = {self.arm: True}
@@ -273,7 +241,7 @@ class PinTransfer(Task):
                 if placed is not None:
                     break
                 yield from sc.hold(sc.dt, label)
-            R = quat_to_mat(quat)
+            R = geometry.mj_quat2mat(quat)
             away = pos - APPROACH_BACK * R[:, 2] + 0.006 * UP - 0.0005 * R[:, 1]
             yield from sc.move({arm: (away, quat)}, self._n("retreat"), label, deviation=0.3, n_via=1)
             if placed is not None and placed.detail == f"{pin}:{target}":
@@ -288,6 +256,6 @@ class PinTransfer(Task):
         east = np.asarray(scene.spec.tissue["targets"]["E"], float)
         R = self.grip_rotation(scene, east)
         sc.automatic = {self.arm: True}
-        yield from sc.move({self.arm: (east + REST * UP, mat_to_quat(R))}, self._n("back"), label,
+        yield from sc.move({self.arm: (east + REST * UP, geometry.mj_mat2quat(R))}, self._n("back"), label,
                            detour={self.arm: 0.012 * UP})
         sc.automatic = {}

@@ -34,13 +34,14 @@ from typing import Callable, Iterator
 
 import numpy as np
 
+from lapsim import geometry
 from lapsim.errors import LapsimError
 from lapsim.operators.subjects import Operator
 from lapsim.sim.scene import Scene
 from lapsim.sim.task_proxies import NeedlePassDetector
 from lapsim.tasks.base import Command, Subtask, Task
 from lapsim.tasks.motion import OracleFailure, Script
-from lapsim.tasks.pin_transfer import body_pose, grasp_proxy, mat_to_quat, quat_to_mat, tip_frame
+from lapsim.tasks.pin_transfer import grasp_proxy, tip_frame
 
 UP = np.array([0.0, 0.0, 1.0])
 
@@ -79,7 +80,7 @@ class _Needle:
 
     def pose(self) -> tuple[np.ndarray, np.ndarray]:
         """Its circle's centre and orientation (task frame), from the physics state."""
-        return body_pose(self.scene, self.body)
+        return self.scene.body_pose(self.body, matrix=True)
 
     def point(self, pose, phi: float) -> np.ndarray:
         c, R = pose
@@ -240,12 +241,12 @@ class _Performance:
 
     def _pre_grasp(self, needle: _Needle, pose, phi: float, side: float, flip: bool = False):
         p, R = grip_pose(needle, pose, phi, side, flip)
-        return p - APPROACH * R[:, 2] + 0.002 * UP, mat_to_quat(R)
+        return p - APPROACH * R[:, 2] + 0.002 * UP, geometry.mj_mat2quat(R)
 
     def _carry(self, sc: Script, arm: str, needle_pose, nominal: float, label: int, others=None,
                detour=None, **kw) -> Iterator[Command]:
         p, R = self._tool_for(arm, needle_pose)
-        goals = {arm: (p, mat_to_quat(R))}
+        goals = {arm: (p, geometry.mj_mat2quat(R))}
         goals.update(others or {})
         det = None if detour is None else {arm: np.asarray(detour, float)}
         yield from sc.move(goals, nominal, label, detour=det, **kw)
@@ -263,7 +264,7 @@ class _Performance:
         for attempt in range(MAX_ATTEMPTS):
             pose = needle.pose()  # where the needle really is
             p, R = grip_pose(needle, pose, phi, side, flip)
-            quat = mat_to_quat(R)
+            quat = geometry.mj_mat2quat(R)
             pre = p - APPROACH * R[:, 2] + 0.002 * UP
             if scene.jaw(arm) < 0.8 * JAW_OPEN:
                 yield from sc.jaw({arm: JAW_OPEN}, NOMINAL["jaw"], label)
@@ -306,7 +307,7 @@ class _Performance:
         found = []
         for flip in flips:
             p, R = grip_pose(needle, pose, phi, side, flip)
-            target, quat = p - APPROACH * R[:, 2] + 0.002 * UP, mat_to_quat(R)
+            target, quat = p - APPROACH * R[:, 2] + 0.002 * UP, geometry.mj_mat2quat(R)
             for turn in (0.0, -np.pi, np.pi, -2 * np.pi, 2 * np.pi):
                 q0 = sc.q[arm].copy()
                 q0[k] = np.clip(roll_now + turn, lo, hi)
@@ -337,14 +338,14 @@ class _Performance:
             raise OracleFailure(f"{scene.name}: {arm} did not let the needle go (jaw at {scene.jaw(arm):.2f} rad)")
         self._grips.pop(arm, None)
         p, q = sc.commanded_pose(arm)
-        z = quat_to_mat(q)[:, 2]
+        z = geometry.mj_quat2mat(q)[:, 2]
         yield from sc.move({arm: (p - APPROACH * z + 0.006 * UP, q)}, NOMINAL["retreat"], label, deviation=0.3,
                            n_via=1)
 
     def _turn_path(self, needle: _Needle, arm: str, i: int, psi_a: float, psi_b: float) -> Callable:
         def path(s: float):
             p, R = self._tool_for(arm, needle.insertion_pose(i, psi_a + s * (psi_b - psi_a)))
-            return p, mat_to_quat(R)
+            return p, geometry.mj_mat2quat(R)
         return path
 
     def _turn(self, sc: Script, needle: _Needle, arm: str, i: int, psi_a: float, psi_b: float, nominal: float,

@@ -32,29 +32,9 @@ from lapsim.tasks.motion import OracleFailure, Script, min_jerk
 # shared geometry of the trainer tasks
 
 
-def to_task(scene: Scene, p_world) -> np.ndarray:
-    """A world point expressed in the task frame."""
-    p = np.asarray(p_world, dtype=float)
-    if scene.task_site is None:
-        return p.copy()
-    R = scene.data.site_xmat[scene.task_site].reshape(3, 3)
-    return R.T @ (p - scene.data.site_xpos[scene.task_site])
-
-
-def to_task_dir(scene: Scene, v_world) -> np.ndarray:
-    v = np.asarray(v_world, dtype=float)
-    if scene.task_site is None:
-        return v.copy()
-    return scene.data.site_xmat[scene.task_site].reshape(3, 3).T @ v
-
-
 def duct_points(scene: Scene, duct) -> np.ndarray:
     """Live positions (n+2, 3), task frame, of ``[anchor_a, v_0, ..., v_{n-1}, anchor_b]`` of a bound duct."""
-    pts = duct.points(scene.data)
-    if scene.task_site is None:
-        return pts
-    R = scene.data.site_xmat[scene.task_site].reshape(3, 3)
-    return (pts - scene.data.site_xpos[scene.task_site]) @ R
+    return scene.to_task(duct.points(scene.data))
 
 
 def point_at_arc(points: np.ndarray, rest_lengths, s: float) -> tuple[np.ndarray, np.ndarray]:
@@ -129,7 +109,7 @@ class Instrument:
         d.qpos[self.scene._qadr[self.arm]] = q_full
         mujoco.mj_kinematics(self.scene.model, d)
         R = d.xmat[self.tool].reshape(3, 3)
-        return to_task_dir(self.scene, R[:, 1]), to_task_dir(self.scene, R[:, 2])
+        return self.scene.to_task_vec(R[:, 1]), self.scene.to_task_vec(R[:, 2])
 
     def roll_for(self, q_full: np.ndarray, opening) -> float:
         """The roll angle (rad, in [-pi, pi]) at which the moving jaw opens toward ``opening`` (task

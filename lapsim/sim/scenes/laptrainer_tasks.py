@@ -35,8 +35,10 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
+from lapsim import geometry
 from lapsim.errors import LapsimError
 from lapsim.sim import proxies, tissue
+from lapsim.sim.robots import ROBOTS
 from lapsim.sim.scenespec import SceneSpec
 
 #: contype of the moving jaw's colliding geoms in the task scenes: it touches the world and the other
@@ -71,9 +73,8 @@ def _task_frame(spec: mujoco.MjSpec) -> tuple[np.ndarray, np.ndarray]:
         raise LapsimError("laptrainer scene: no site 'task' (the task frame)")
     bpos, brot = tissue.body_world_pose(spec, site.parent.name)
     q = np.asarray(site.quat, dtype=float)
-    srot = np.zeros(9)
-    mujoco.mju_quat2Mat(srot, q / np.linalg.norm(q))
-    return bpos + brot @ np.asarray(site.pos, dtype=float), brot @ srot.reshape(3, 3)
+    srot = geometry.mj_quat2mat(q / np.linalg.norm(q))
+    return bpos + brot @ np.asarray(site.pos, dtype=float), brot @ srot
 
 
 def _robot(left_tool: str, right_tool: str) -> tuple[mujoco.MjSpec, np.ndarray, np.ndarray]:
@@ -138,7 +139,7 @@ def _add_base(spec: mujoco.MjSpec, top: np.ndarray, floor_z: float) -> str:
 
 
 def _in_task(origin: np.ndarray, rot: np.ndarray, p: np.ndarray) -> tuple[float, ...]:
-    return tuple(float(x) for x in rot.T @ (np.asarray(p) - origin))
+    return tuple(float(x) for x in geometry.frame_points(origin, rot, np.asarray(p)))
 
 
 def _duct_point(duct: tissue.DuctHandles, spec: mujoco.MjSpec, s: float) -> np.ndarray:
@@ -183,7 +184,7 @@ def build_tissue_division(seed: int | None = None, jitter: float | None = None, 
         "hold_point": _in_task(origin, rot, hold_point), "cut_point": _in_task(origin, rot, cut_point),
         "seed": seed,
     }
-    return SceneSpec(name="laptrainer_tissue_division", robot="laptrainer", arms=("left", "right"), spec=spec,
+    return SceneSpec(name="laptrainer_tissue_division", robot="laptrainer", arms=ROBOTS["laptrainer"].arms, spec=spec,
                      proxies=[grasp, cut], description="cystic duct between gallbladder and a fixed base; "
                      "left grasper holds, right scissors divide", tissue=info)
 
@@ -244,6 +245,6 @@ def build_clip_deployment(seed: int | None = None, jitter: float | None = None, 
         "clip_zone": (lo, hi), "clip_zone_m": (lo * duct.length, hi * duct.length),
         "clips": clip.clips, "seed": seed,
     }
-    return SceneSpec(name="laptrainer_clip_deployment", robot="laptrainer", arms=("left", "right"), spec=spec,
+    return SceneSpec(name="laptrainer_clip_deployment", robot="laptrainer", arms=ROBOTS["laptrainer"].arms, spec=spec,
                      proxies=[grasp, clip], description="gallbladder membrane and cystic duct; left grasper "
                      "holds the gallbladder, right clip applier clips the duct in the marked zone", tissue=info)
