@@ -197,3 +197,21 @@ def test_task_frame_methods_match_mujoco(name):
         scene.body_pose("no_such_body")
     with pytest.raises(LapsimError, match="frame"):
         scene.body_pose(bodies[0], frame="tip")
+
+
+@pytest.mark.parametrize("name", ["laptrainer", "davinci"])
+def test_robot_table_matches_the_models(name):
+    from lapsim.sim.robots import JAW_JOINTS, ROBOT_ARMS, ROBOTS
+
+    robot = ROBOTS[name]
+    scene = load_scene(name)
+    assert scene.arms == robot.arms == ROBOT_ARMS[name] and robot.jaw_joint in JAW_JOINTS
+    for arm in robot.arms:
+        assert scene.joint_names[arm] == robot.joints and robot.joints[-1] == robot.jaw_joint
+        for site in robot.sites:
+            assert mujoco.mj_name2id(scene.model, mujoco.mjtObj.mjOBJ_SITE, robot.site(arm, site)) >= 0
+        for body in (robot.tool_body(arm), robot.jaw_body(arm)):
+            assert mujoco.mj_name2id(scene.model, mujoco.mjtObj.mjOBJ_BODY, body) >= 0
+        assert robot.jaw(arm) == f"{arm}/{robot.jaw_joint}"
+    with pytest.raises(LapsimError, match="unknown"):
+        robot.joint(robot.arms[0], "elbow")
