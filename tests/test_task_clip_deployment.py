@@ -1,8 +1,9 @@
 """The clip-deployment task: its oracle succeeds, and what it records agrees with the physics.
 
-As in test_task_tissue_division.py, the 50 performances (S1/S2/S3 in turn, variability on, jittered
-tissue) are run once by a probe that reads the welds straight from MuJoCo at every control period;
-where the clip sits on the duct is measured here by brute force over the duct's polyline.
+As in test_task_tissue_division.py, the quick performances of the task contract (S1/S2/S3/S1, variability
+on, jittered tissue) come with a log of the welds read straight from MuJoCo before every oracle command;
+where the clip sits on the duct is measured here by brute force over the duct's polyline. The 50-seed
+statistics are ``lapsim bench tasks``.
 """
 
 from __future__ import annotations
@@ -10,15 +11,13 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 import pytest
+from conftest import QUICK_SEEDS, SUBJECTS
 
 from lapsim.operators.subjects import Operator, subject
 from lapsim.tasks import get_task
 from lapsim.tasks.base import perform
 from lapsim.tasks.clip_deployment import ClipDeployment
-from lapsim.tasks.motion import OracleFailure
 
-N_SEEDS = 50
-SUBJECTS = ("S1", "S2", "S3")
 DEPLOY = 4
 
 
@@ -49,39 +48,25 @@ def clip_on_duct(scene):
     return best[1], best[0]
 
 
-class Probe(ClipDeployment):
-    """The task with a log of the welds taken before every oracle command."""
-
-    def oracle(self, scene, operator):
-        m, d = scene.model, scene.data
-        tissue = scene.spec.tissue
-        clip = tissue["clips"][0]
-        attach = ids(m, mujoco.mjtObj.mjOBJ_EQUALITY, [f"{clip}/on:{v}" for v in tissue["duct"].vertex_bodies])
-        wall = ids(m, mujoco.mjtObj.mjOBJ_EQUALITY,
-                   [f"left/grasp:{v}" for v in tissue["membrane"].free_vertex_bodies])
-        self.log = []
-        for cmd in super().oracle(scene, operator):
-            self.log.append((scene.time, cmd.label, bool(d.eq_active[attach].any()), bool(d.eq_active[wall].any())))
-            yield cmd
-
-
 def run(seed: int, name: str, task=None, jitter=True, rate=None):
-    task = task or Probe()
+    task = task or ClipDeployment()
     scene = task.make_scene(seed if jitter else None)
     demo = perform(task, Operator(subject(name), seed), scene=scene, rate=rate)
     return task, scene, demo
 
 
 @pytest.fixture(scope="module")
-def runs():
+def runs(oracle_run):
+    """seed -> (log rows (t, label, clip attached, gallbladder wall held), scene, demo)."""
     out = {}
-    for seed in range(N_SEEDS):
-        try:
-            task, scene, demo = run(seed, SUBJECTS[seed % 3])
-        except OracleFailure:
-            out[seed] = None
-            continue
-        out[seed] = (np.array(task.log), scene, demo)
+    for seed in QUICK_SEEDS:
+        r = oracle_run("clip_deployment", seed)
+        tissue = r.scene.spec.tissue
+        clip = tissue["clips"][0]
+        attach = r.equalities([f"{clip}/on:{v}" for v in tissue["duct"].vertex_bodies])
+        wall = r.equalities([f"left/grasp:{v}" for v in tissue["membrane"].free_vertex_bodies])
+        log = np.column_stack([r.t, r.label, r.eq_active[:, attach].any(axis=1), r.eq_active[:, wall].any(axis=1)])
+        out[seed] = (log, r.scene, r.demo)
     return out
 
 
@@ -95,29 +80,9 @@ def test_task_definition():
     assert not any(task.automatable)
 
 
-def test_oracle_succeeds_in_95_percent_of_50_seeds(runs):
-    ok = [s for s, r in runs.items() if r is not None and r[2].success]
-    assert len(ok) >= 0.95 * N_SEEDS, f"succeeded {len(ok)}/{N_SEEDS}"
-    durations = [runs[s][2].t[-1] for s in ok]
-    assert 20.0 <= np.mean(durations) <= 45.0
-    assert max(durations) < ClipDeployment.max_duration
-
-
-def test_labels_cover_all_subtasks_in_order(runs):
-    n_sub = len(ClipDeployment.subtasks)
-    for r in runs.values():
-        if r is None:
-            continue
-        demo = r[2]
-        assert np.all(np.diff(demo.label) >= 0)
-        assert demo.label[0] == 0 and demo.label[-1] == n_sub - 1
-        assert set(np.unique(demo.label)) == set(range(n_sub))
-
-
 def test_clip_event_agrees_with_the_physics(runs):
     for seed, r in runs.items():
-        if r is None or not r[2].success:
-            continue
+        assert r is not None and r[2].success, seed
         log, scene, demo = r
         t, label, attached, held = log.T
         clips = [e for e in demo.events if e.kind == "clip"]
@@ -170,26 +135,13 @@ def test_success_check_known_answers(runs):
 
 
 def test_same_seed_same_arrays_different_seeds_differ(runs):
-    seed = 4
+    seed = 0
     _, _, again = run(seed, SUBJECTS[seed % 3], task=ClipDeployment())  # without the probe
     first = runs[seed][2]
     for field in ("t", "qpos", "qvel", "jaw", "tip_pos", "tip_quat", "tip_linvel", "tip_angvel", "master_pos",
                   "master_quat", "clutch", "label"):
         assert np.array_equal(getattr(first, field), getattr(again, field)), field
     assert [(e.time, e.kind, e.detail) for e in first.events] == [(e.time, e.kind, e.detail) for e in again.events]
-    other = runs[seed + 3][2]
+    other = runs[3][2]  # same subject, another seed
     n = min(len(first), len(other))
     assert np.abs(first.qpos[:n] - other.qpos[:n]).max() > 1e-3
-
-
-def test_subject_2_swings_tighter_than_subject_3(runs):
-    """The paper: in clip deployment Subject 2 controls the span of instrument swing more closely
-    than Subject 3. Pitch/yaw range over a performance, averaged over the subject's performances among
-    the 50, both instruments."""
-    span = {}
-    for k, name in ((1, "S2"), (2, "S3")):
-        rows = [[np.ptp(r[2].joints(arm)[:, :2], axis=0).mean() for arm in ("left", "right")]
-                for seed, r in runs.items() if seed % 3 == k and r is not None]
-        assert len(rows) >= 10
-        span[name] = np.mean(rows, axis=0)
-    assert np.all(span["S2"] < 0.9 * span["S3"]), span

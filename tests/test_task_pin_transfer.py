@@ -1,27 +1,24 @@
 """The pin task (Table I of the da Vinci paper): subtasks, the success check, the closed-loop oracle.
 
-The oracle test runs 50 full performances with the synthetic operators' variability on (subjects
-S1, S2, S3 in turn: hesitations and missed grasps followed by retries included), recorded at a low
-rate to keep it cheap, in two worker processes.
+The oracle checks run on the quick performances of the task contract (tests/conftest.py
+``QUICK_SEEDS``: subjects S1, S2, S3, S1 with their variability on, hesitations and missed grasps
+followed by retries included), shared with tests/test_contract_tasks.py. The 50-seed statistics (success
+rate, times, how often a grasp is missed and retried, the subtasks' spread) are ``lapsim bench tasks``.
 """
 
 from __future__ import annotations
 
 import hashlib
-import os
-from concurrent.futures import ProcessPoolExecutor
 
 import mujoco
 import numpy as np
 import pytest
+from conftest import QUICK_SEEDS, SUBJECTS
 
 from lapsim.operators.subjects import Operator, subject
 from lapsim.tasks.base import perform
 from lapsim.tasks.pin_transfer import PinTransfer
 
-N_SEEDS = 50
-RATE = 4.0  # Hz: low, the test is about the performance, not the recording
-SUBJECTS = ("S1", "S2", "S3")
 
 #: Table I of Padoy & Hager, typed from the paper (the star marks the automated subtasks)
 TABLE_I = [("Grab pin1 from East", False), ("Move pin1 to North", True), ("Pin pin1", False),
@@ -39,20 +36,26 @@ def _digest(demo) -> str:
     return h.hexdigest()
 
 
-def _run(seed: int) -> dict:
-    task = PinTransfer()
-    op = Operator(subject(SUBJECTS[seed % 3]), seed)
-    demo = perform(task, op, rate=RATE, jitter_seed=seed)
+def _summary(task, demo, seed: int) -> dict:
     return {"seed": seed, "success": demo.success, "t": demo.t, "label": demo.label, "jaw": demo.jaw,
             "events": [(e.time, e.kind, e.arm, e.detail) for e in demo.events], "digest": _digest(demo),
-            "variability": demo.meta["variability"], "arm_index": demo.arms.index(task.arm)}
+            "variability": demo.meta["variability"], "rate": demo.meta["rate"], "arm_index": demo.arms.index(task.arm), }
+
+
+def _run(seed: int) -> dict:
+    """Performance ``seed`` again, from scratch (as the contract's runs were made)."""
+    task = PinTransfer()
+    op = Operator(subject(SUBJECTS[seed % 3]), seed)
+    return _summary(task, perform(task, op, jitter_seed=seed), seed)
 
 
 @pytest.fixture(scope="module")
-def runs():
-    workers = max(1, min(2, os.cpu_count() or 1))
-    with ProcessPoolExecutor(max_workers=workers) as pool:
-        return list(pool.map(_run, range(N_SEEDS)))
+def runs(oracle_run):
+    out = []
+    for seed in QUICK_SEEDS:
+        r = oracle_run("pin_transfer", seed)
+        out.append(_summary(r.task, r.demo, seed))
+    return out
 
 
 def _windows(run) -> dict[int, tuple[float, float]]:
@@ -62,7 +65,7 @@ def _windows(run) -> dict[int, tuple[float, float]]:
     for k in np.unique(lab):
         first = t[np.flatnonzero(lab == k)[0]]
         later = np.flatnonzero(lab > k)
-        out[int(k)] = (float(first), float(t[later[0]]) if later.size else float(t[-1]) + 1.0 / RATE)
+        out[int(k)] = (float(first), float(t[later[0]]) if later.size else float(t[-1]) + 1.0 / run["rate"])
     return out
 
 
@@ -116,16 +119,9 @@ def test_success_is_read_from_the_pins(case, expect):
 
 
 # ------------------------------------------------------------------------------------- the oracle
-def test_oracle_succeeds_in_95_percent_of_50_seeds(runs):
-    assert all(r["variability"] for r in runs)
-    ok = sum(r["success"] for r in runs)
-    assert ok >= int(np.ceil(0.95 * N_SEEDS)), f"{ok}/{N_SEEDS} performances succeeded"
-
-
-def test_missed_grasps_are_retried(runs):
-    """Some performances close the jaws more often than they grasp (a miss, then a retry), and those
-    succeed as well: every pin was still taken and placed."""
-    retried = []
+def test_every_grasp_closes_the_jaws(runs):
+    """Every grasp event comes from a closing of the jaws (more closings than grasps is a miss and a retry:
+    how often over 50 seeds, and whether those still succeed, is the bench's)."""
     for r in runs:
         jaw = r["jaw"][:, r["arm_index"]]
         closures, armed = 0, jaw[0] > 0.5
@@ -137,22 +133,17 @@ def test_missed_grasps_are_retried(runs):
                 armed = False
         grasps = sum(1 for e in r["events"] if e[1] == "grasp")
         assert closures >= grasps
-        if closures > grasps:
-            retried.append(r["success"])
-    assert len(retried) >= 3
-    assert sum(retried) >= len(retried) - 1
 
 
 def test_events_and_labels_agree_with_the_physics(runs):
     n_sub = len(TABLE_I)
     for r in runs:
-        if not r["success"]:
-            continue
+        assert r["success"], r["seed"]
         lab = r["label"]
         assert np.all(np.diff(lab) >= 0), f"seed {r['seed']}: labels go back"
         assert set(np.unique(lab)) == set(range(n_sub)), f"seed {r['seed']}: not every subtask is labelled"
         win = _windows(r)
-        dt = 1.0 / RATE
+        dt = 1.0 / r["rate"]
         for k, (pin, goal) in enumerate(GOALS.items()):
             placed = [e for e in r["events"] if e[1] == "pin_placed" and e[3].startswith(pin + ":")]
             assert placed and placed[-1][3] == f"{pin}:{goal}", f"seed {r['seed']}: {pin} placed {placed}"
@@ -165,15 +156,8 @@ def test_events_and_labels_agree_with_the_physics(runs):
             assert g0 - dt <= grasped[0][0] <= g1 + dt
 
 
-def test_durations_vary_and_stay_near_the_paper(runs):
-    durs = np.array([[np.sum(r["label"] == k) / RATE for k in range(len(TABLE_I))] for r in runs])
-    assert np.all(durs.std(axis=0) > 0.05 * durs.mean(axis=0))  # each subtask's duration varies
-    total = np.array([r["t"][-1] for r in runs])
-    assert 35.0 < total.mean() < 60.0  # the paper: 48 s on average
-
-
 def test_same_seed_same_demonstration_other_seeds_differ(runs):
     again = _run(0)
     assert again["digest"] == runs[0]["digest"]
     assert np.array_equal(again["label"], runs[0]["label"])
-    assert len({r["digest"] for r in runs}) == N_SEEDS
+    assert len({r["digest"] for r in runs}) == len(QUICK_SEEDS)

@@ -1,30 +1,27 @@
 """The suturing task (Table II of the da Vinci paper): subtasks, the success check, the closed-loop
 oracle with its handovers.
 
-The oracle test runs 50 full performances with the synthetic operators' variability on (subjects
-S1, S2, S3 in turn: hesitations and missed grasps followed by retries included), recorded at a low
-rate to keep it cheap, in two worker processes.
+The oracle checks run on the quick performances of the task contract (tests/conftest.py
+``QUICK_SEEDS``: subjects S1, S2, S3, S1 with their variability on, hesitations and missed grasps
+followed by retries included), shared with tests/test_contract_tasks.py. The 50-seed statistics (success
+rate, times, how often a grasp is missed and retried, the subtasks' spread) are ``lapsim bench tasks``.
 """
 
 from __future__ import annotations
 
 import hashlib
 import math
-import os
-from concurrent.futures import ProcessPoolExecutor
 
 import mujoco
 import numpy as np
 import pytest
+from conftest import QUICK_SEEDS, SUBJECTS
 
 from lapsim.operators.subjects import Operator, subject
 from lapsim.sim.task_proxies import NeedlePassDetector
 from lapsim.tasks.base import perform
 from lapsim.tasks.running_suture import RunningSuture
 
-N_SEEDS = 50
-RATE = 4.0
-SUBJECTS = ("S1", "S2", "S3")
 
 #: Table II of Padoy & Hager, typed from the paper (the star marks the automated subtasks)
 TABLE_II = [
@@ -46,20 +43,26 @@ def _digest(demo) -> str:
     return h.hexdigest()
 
 
+def _summary(task, demo, seed: int) -> dict:
+    return {"seed": seed, "success": demo.success, "t": demo.t, "label": demo.label, "jaw": demo.jaw,
+            "events": [(e.time, e.kind, e.arm, e.detail) for e in demo.events], "digest": _digest(demo),
+            "variability": demo.meta["variability"], "rate": demo.meta["rate"], "arms": demo.arms, }
+
+
 def _run(seed: int) -> dict:
+    """Performance ``seed`` again, from scratch (as the contract's runs were made)."""
     task = RunningSuture()
     op = Operator(subject(SUBJECTS[seed % 3]), seed)
-    demo = perform(task, op, rate=RATE, jitter_seed=seed)
-    return {"seed": seed, "success": demo.success, "t": demo.t, "label": demo.label, "jaw": demo.jaw,
-            "arms": demo.arms, "events": [(e.time, e.kind, e.arm, e.detail) for e in demo.events],
-            "digest": _digest(demo), "variability": demo.meta["variability"]}
+    return _summary(task, perform(task, op, jitter_seed=seed), seed)
 
 
 @pytest.fixture(scope="module")
-def runs():
-    workers = max(1, min(2, os.cpu_count() or 1))
-    with ProcessPoolExecutor(max_workers=workers) as pool:
-        return list(pool.map(_run, range(N_SEEDS)))
+def runs(oracle_run):
+    out = []
+    for seed in QUICK_SEEDS:
+        r = oracle_run("running_suture", seed)
+        out.append(_summary(r.task, r.demo, seed))
+    return out
 
 
 def _windows(run) -> dict[int, tuple[float, float]]:
@@ -68,7 +71,7 @@ def _windows(run) -> dict[int, tuple[float, float]]:
     for k in np.unique(lab):
         first = t[np.flatnonzero(lab == k)[0]]
         later = np.flatnonzero(lab > k)
-        out[int(k)] = (float(first), float(t[later[0]]) if later.size else float(t[-1]) + 1.0 / RATE)
+        out[int(k)] = (float(first), float(t[later[0]]) if later.size else float(t[-1]) + 1.0 / run["rate"])
     return out
 
 
@@ -123,14 +126,7 @@ def test_success_is_read_from_the_needle_passes(order, expect):
 
 
 # ------------------------------------------------------------------------------------- the oracle
-def test_oracle_succeeds_in_95_percent_of_50_seeds(runs):
-    assert all(r["variability"] for r in runs)
-    ok = sum(r["success"] for r in runs)
-    assert ok >= int(np.ceil(0.95 * N_SEEDS)), f"{ok}/{N_SEEDS} performances succeeded"
-
-
-def test_missed_grasps_are_retried(runs):
-    retried = []
+def test_every_grasp_closes_the_jaws(runs):
     for r in runs:
         closures = 0
         for j in range(len(r["arms"])):
@@ -144,17 +140,12 @@ def test_missed_grasps_are_retried(runs):
                     armed = False
         grasps = sum(1 for e in r["events"] if e[1] == "grasp")
         assert closures >= grasps
-        if closures > grasps:
-            retried.append(r["success"])
-    assert len(retried) >= 3
-    assert sum(retried) >= len(retried) - 1
 
 
 def test_events_labels_and_handovers_agree_with_the_physics(runs):
-    dt = 1.0 / RATE
     for r in runs:
-        if not r["success"]:
-            continue
+        assert r["success"], r["seed"]
+        dt = 1.0 / r["rate"]
         lab = r["label"]
         assert np.all(np.diff(lab) >= 0), f"seed {r['seed']}: labels go back"
         assert set(np.unique(lab)) == set(range(len(TABLE_II)))
@@ -178,14 +169,7 @@ def test_events_labels_and_handovers_agree_with_the_physics(runs):
             assert passed[k][0] < grasps[2 * k + 1][0] <= t1 + dt
 
 
-def test_durations_vary_and_stay_near_the_paper(runs):
-    durs = np.array([[np.sum(r["label"] == k) / RATE for k in range(len(TABLE_II))] for r in runs])
-    assert np.all(durs.std(axis=0) > 0.03 * durs.mean(axis=0))
-    total = np.array([r["t"][-1] for r in runs])
-    assert 50.0 < total.mean() < 78.0  # the paper: 64 s on average
-
-
 def test_same_seed_same_demonstration_other_seeds_differ(runs):
     again = _run(1)
     assert again["digest"] == runs[1]["digest"]
-    assert len({r["digest"] for r in runs}) == N_SEEDS
+    assert len({r["digest"] for r in runs}) == len(QUICK_SEEDS)

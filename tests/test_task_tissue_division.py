@@ -1,69 +1,46 @@
 """The tissue-division task: its oracle succeeds, and what it records agrees with the physics.
 
-The 50 performances (subjects S1/S2/S3 in turn, variability on, tissue positions jittered by the seed)
-are run once for the module by a probe that reads the physics state at every control period straight
-from MuJoCo (link equalities, grasp welds, constraint forces): the checks compare the recorded events
-and labels with that state, not with anything the oracle computes.
+The quick performances of the task contract (tests/conftest.py ``QUICK_SEEDS``: subjects S1/S2/S3/S1,
+variability on, tissue positions jittered by the seed) are shared with tests/test_contract_tasks.py; each
+comes with a log of the physics state read straight from MuJoCo before every oracle command (link
+equalities, grasp welds, constraint forces): the checks compare the recorded events and labels with that
+state, not with anything the oracle computes. The 50-seed statistics (success rate, times, missed grasps,
+the subjects' swing) are ``lapsim bench tasks``.
 """
 
 from __future__ import annotations
 
-import mujoco
 import numpy as np
 import pytest
+from conftest import QUICK_SEEDS, SUBJECTS
 
 from lapsim.operators.subjects import Operator, subject
 from lapsim.tasks import get_task
 from lapsim.tasks.base import perform
-from lapsim.tasks.motion import OracleFailure
 from lapsim.tasks.tissue_division import TissueDivision
 
-N_SEEDS = 50
-SUBJECTS = ("S1", "S2", "S3")
 DIVIDE = 4
 
 
-def equality_ids(model, names):
-    ids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_EQUALITY, n) for n in names]
-    assert min(ids) >= 0
-    return np.array(ids)
-
-
-class Probe(TissueDivision):
-    """The task with a log of the physics state taken before every oracle command."""
-
-    def oracle(self, scene, operator):
-        m, d = scene.model, scene.data
-        duct = scene.spec.tissue["duct"]
-        links = equality_ids(m, duct.link_equalities)
-        welds = equality_ids(m, [f"left/grasp:{v}" for v in duct.vertex_bodies])
-        self.log = []
-        for cmd in super().oracle(scene, operator):
-            n = d.nefc
-            rows = (d.efc_type[:n] == mujoco.mjtConstraint.mjCNSTR_EQUALITY) & np.isin(d.efc_id[:n], links)
-            pull = float(max(0.0, -d.efc_force[:n][rows].min())) if rows.any() else 0.0
-            self.log.append((scene.time, cmd.label, int(d.eq_active[links].sum()), pull,
-                             bool(d.eq_active[welds].any())))
-            yield cmd
-
-
 def run(seed: int, name: str, task=None, jitter=True, rate=None):
-    task = task or Probe()
+    task = task or TissueDivision()
     scene = task.make_scene(seed if jitter else None)
     demo = perform(task, Operator(subject(name), seed), scene=scene, rate=rate)
     return task, scene, demo
 
 
 @pytest.fixture(scope="module")
-def runs():
+def runs(oracle_run):
+    """seed -> (log rows (t, label, intact links, pull on the links, held), scene, demo)."""
     out = {}
-    for seed in range(N_SEEDS):
-        try:
-            task, scene, demo = run(seed, SUBJECTS[seed % 3])
-        except OracleFailure:
-            out[seed] = None
-            continue
-        out[seed] = (np.array(task.log), scene, demo)
+    for seed in QUICK_SEEDS:
+        r = oracle_run("tissue_division", seed)
+        duct = r.scene.spec.tissue["duct"]
+        links = r.equalities(duct.link_equalities)
+        welds = r.equalities([f"left/grasp:{v}" for v in duct.vertex_bodies])
+        pull = np.maximum(0.0, -r.eq_force[:, links].min(axis=1))
+        log = np.column_stack([r.t, r.label, r.eq_active[:, links].sum(axis=1), pull, r.eq_active[:, welds].any(axis=1)])
+        out[seed] = (log, r.scene, r.demo)
     return out
 
 
@@ -77,22 +54,17 @@ def test_task_definition():
     assert not any(task.automatable)
 
 
-def test_oracle_succeeds_in_95_percent_of_50_seeds(runs):
-    ok = [s for s, r in runs.items() if r is not None and r[2].success]
-    assert len(ok) >= 0.95 * N_SEEDS, f"succeeded {len(ok)}/{N_SEEDS}"
-    # performances of 25-40 s simulated on average, none past the task's limit
-    durations = [runs[s][2].t[-1] for s in ok]
-    assert 20.0 <= np.mean(durations) <= 45.0
-    assert max(durations) < TissueDivision.max_duration
-
-
-def test_variability_includes_missed_grasps(runs):
-    """Some performances close the grasper more than once (a miss, then a retry): counted on the
-    recorded left jaw angle, closings from above 0.5 rad to below 0.25 rad before the grasp."""
-    retries = 0
+def test_performances_stay_within_the_time_limit(runs):
+    """The trainer's 25-40 s, with room for the subjects' hesitations (the mean over 50 seeds: the bench)."""
     for r in runs.values():
-        if r is None:
-            continue
+        assert 15.0 <= r[2].t[-1] < TissueDivision.max_duration
+
+
+def test_the_grasper_closes_before_it_grasps(runs):
+    """Every performance closes the grasper at least once before the grasp (more than once is a miss and
+    a retry: how often over 50 seeds is the bench's): counted on the recorded left jaw angle, closings
+    from above 0.5 rad to below 0.25 rad before the grasp."""
+    for r in runs.values():
         demo = r[2]
         t_grasp = next(e.time for e in demo.events if e.kind == "grasp" and e.arm == "left")
         jaw = demo.jaw[demo.t <= t_grasp + 0.5, 0]
@@ -103,28 +75,12 @@ def test_variability_includes_missed_grasps(runs):
             elif opened and a < 0.25:
                 closings, opened = closings + 1, False
         assert closings >= 1
-        retries += closings > 1
-    assert retries >= 1
-
-
-def test_labels_cover_all_subtasks_in_order(runs):
-    n_sub = len(TissueDivision.subtasks)
-    for r in runs.values():
-        if r is None:
-            continue
-        demo = r[2]
-        assert np.all(np.diff(demo.label) >= 0)
-        assert demo.label[0] == 0 and demo.label[-1] == n_sub - 1
-        assert set(np.unique(demo.label)) == set(range(n_sub))
-        assert np.allclose(np.diff(demo.t), 1 / 8.3, atol=0.003)
 
 
 def test_scissors_open_and_close_more_than_once(runs):
     """Fig. 4 of the paper: the handle shows several open and close actions. On the recorded right
     jaw angle: at least two openings past 0.5 rad, each followed by a closing below 0.4 rad."""
     for r in runs.values():
-        if r is None:
-            continue
         jaw = r[2].jaw[:, 1]
         cycles, opened = 0, False
         for a in jaw:
@@ -137,8 +93,7 @@ def test_scissors_open_and_close_more_than_once(runs):
 
 def test_cut_event_agrees_with_the_physics(runs):
     for seed, r in runs.items():
-        if r is None or not r[2].success:
-            continue
+        assert r is not None and r[2].success, seed
         log, scene, demo = r
         t, label, intact, pull, held = log.T
         n_links = scene.spec.tissue["duct"].n_links
@@ -185,26 +140,14 @@ def test_success_check_known_answers(runs):
 
 
 def test_same_seed_same_arrays_different_seeds_differ(runs):
-    seed = 3
+    seed = 0
     _, _, again = run(seed, SUBJECTS[seed % 3], task=TissueDivision())  # without the probe
     first = runs[seed][2]
     for field in ("t", "qpos", "qvel", "jaw", "tip_pos", "tip_quat", "tip_linvel", "tip_angvel", "master_pos",
                   "master_quat", "clutch", "label"):
         assert np.array_equal(getattr(first, field), getattr(again, field)), field
     assert [(e.time, e.kind, e.detail) for e in first.events] == [(e.time, e.kind, e.detail) for e in again.events]
-    other = runs[seed + 3][2]  # same subject, another seed
+    other = runs[3][2]  # same subject, another seed
     n = min(len(first), len(other))
     assert len(first) != len(other) or not np.allclose(first.qpos[:n], other.qpos[:n])
     assert np.abs(first.qpos[:n] - other.qpos[:n]).max() > 1e-3
-
-
-def test_subject_2_swings_tighter_than_subject_3(runs):
-    """The span of instrument swing (pitch and yaw range over a performance, averaged over the
-    subject's performances among the 50): Subject 2 keeps it tighter than Subject 3, both instruments."""
-    span = {}
-    for k, name in ((1, "S2"), (2, "S3")):
-        rows = [[np.ptp(r[2].joints(arm)[:, :2], axis=0).mean() for arm in ("left", "right")]
-                for seed, r in runs.items() if seed % 3 == k and r is not None]
-        assert len(rows) >= 10
-        span[name] = np.mean(rows, axis=0)
-    assert np.all(span["S2"] < 0.9 * span["S3"]), span
