@@ -70,10 +70,15 @@ def _is_real(v) -> bool:
 
 
 def integer(lo: int | None = None, hi: int | None = None, none: bool = False) -> Param:
-    """An integer in ``[lo, hi]``."""
-    words = "an integer" + (f" >= {lo}" if lo is not None and hi is None else "") + \
-        (f" in [{lo}, {hi}]" if lo is not None and hi is not None else "") + \
-        (f" <= {hi}" if hi is not None and lo is None else "")
+    """An integer in ``[lo, hi]`` (an open end: None)."""
+    if lo is not None and hi is not None:
+        words = f"an integer in [{lo}, {hi}]"
+    elif lo is not None:
+        words = f"an integer >= {lo}"
+    elif hi is not None:
+        words = f"an integer <= {hi}"
+    else:
+        words = "an integer"
     return Param(lambda v: _is_int(v) and (lo is None or v >= lo) and (hi is None or v <= hi), words, none)
 
 

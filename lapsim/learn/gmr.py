@@ -223,7 +223,7 @@ class _FullGMM:
 
 
 class GMRModel(Estimator):
-    """GMM/GMR model of a set of demonstrations with motion primitives from mean shift (see module doc).
+    """GMM/GMR model of a set of demonstrations with motion primitives from mean shift (see docs/learn/gmr.md).
 
     Parameters: ``primitives`` ("adaptive" | "fixed" | "kmeans"), ``n_components`` (K for k-means; None: the
     K found by adaptive mean shift), ``pca`` (True/False), ``variance`` (PCA variance kept), ``bandwidth``

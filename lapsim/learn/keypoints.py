@@ -355,7 +355,7 @@ class KeypointModel(Estimator):
         present = ~np.isnan(times)
         rmse = np.full(n_sets, np.nan)
         for j in range(n_sets):
-            v = values[present[:, j], j] / scale  # in the units of the scores (see the module docstring)
+            v = values[present[:, j], j] / scale  # in the units of the scores (docs/learn/keypoints.md)
             if v.shape[0] >= 2:
                 rmse[j] = np.sqrt(np.mean(np.sum((v - v.mean(axis=0)) ** 2, axis=1)))
         med = float(np.nanmedian(rmse)) if np.any(~np.isnan(rmse)) else 1.0
@@ -403,7 +403,7 @@ class KeypointModel(Estimator):
         return self
 
     def _fill_gaps(self, times, values, tmaps, X):
-        """Extra sites inside every demonstration's long gaps between its aligned key points (module docstring).
+        """Extra sites inside every demonstration's long gaps between its aligned key points (docs/learn/keypoints.md).
 
         Returns ``(fill_times, fill_values, h)``: 1-D times, (n, D) values, and the typical key-point spacing h.
         """
@@ -535,7 +535,7 @@ def _demonstration_list(demos) -> list[np.ndarray]:
 
 
 def _feature_scale(pooled: np.ndarray, how) -> np.ndarray:
-    """Divisor of every dimension before PCA (see the module docstring, "Units")."""
+    """Divisor of every dimension before PCA (docs/learn/keypoints.md, "Units")."""
     D = pooled.shape[1]
     sd = pooled.std(axis=0)
     if how == "none":
