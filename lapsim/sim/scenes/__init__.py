@@ -24,9 +24,9 @@ class SceneEntry:
 
 
 _ENTRIES = [
-    SceneEntry("laptrainer", "laptrainer", "lapsim.sim.scenes.robots", "build_laptrainer",
+    SceneEntry("laptrainer", "laptrainer", "lapsim.sim.scenes.bare_robots", "build_laptrainer",
                "the 10-DOF robotic laparoscopic trainer in its box trainer, no tissue", False),
-    SceneEntry("davinci", "davinci", "lapsim.sim.scenes.robots", "build_davinci",
+    SceneEntry("davinci", "davinci", "lapsim.sim.scenes.bare_robots", "build_davinci",
                "the two-arm da Vinci-like robot (two PSMs) over its task platform, no props", False),
     SceneEntry("laptrainer_tissue_division", "laptrainer", "lapsim.sim.scenes.laptrainer_tasks",
                "build_tissue_division", "cystic duct between gallbladder and a fixed base; grasper + scissors", True),
