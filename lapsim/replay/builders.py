@@ -25,9 +25,6 @@ from lapsim.replay.sources import unwrap
 __all__ = ["make_plan", "plan_from_gmr", "plan_from_keypoints", "plan_from_averages", "plan_from_demo",
            "mean_jaw_profile"]
 
-ROBOT_ARMS = {"laptrainer": ("left", "right"), "davinci": ("psm1", "psm2")}
-
-
 def _origin(obj: Any, meta: Mapping | None) -> dict[str, str | None]:
     """Robot and task a model was learned for, where the model or its file's header says it."""
     info: dict[str, str | None] = {"robot": None, "task": None}
@@ -50,6 +47,9 @@ def _origin(obj: Any, meta: Mapping | None) -> dict[str, str | None]:
 
 
 def _robot_of_arms(arms: Iterable[str]) -> str | None:
+    """The robot (:data:`lapsim.sim.robots.ROBOT_ARMS`) whose arms these are; None when none has them all."""
+    from lapsim.sim.robots import ROBOT_ARMS
+
     arms = set(arms)
     for robot, names in ROBOT_ARMS.items():
         if arms and arms <= set(names):

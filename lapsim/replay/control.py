@@ -33,7 +33,6 @@ from lapsim.replay.plan import CONTROL_RATE, CartesianSegment, JointSegment, Pla
 
 __all__ = ["Controller", "Tracker"]
 
-JAW_JOINTS = ("handle", "jaw")
 _MAX_HINGE_SPEED = 1.0  # rad/s, transitions between segments
 _MAX_SLIDE_SPEED = 0.05  # m/s
 _MAX_LISTED = 20  # failures / violations listed in a result (all are counted)
@@ -77,7 +76,10 @@ class Controller:
                  ik_tol_pos: float, ik_tol_rot: float, record: bool, record_every: int):
         import mujoco
 
+        from lapsim.sim.robots import JAW_JOINTS
+
         self.mj = mujoco
+        self.jaw_joints = JAW_JOINTS  # a jaw is an ordinary joint here, but clipped at its stops
         self.task, self.plan, self.scene = task, plan, scene
         self.settle = float(settle)
         self.on_unreachable = on_unreachable
@@ -101,7 +103,7 @@ class Controller:
             self.qadr[arm] = np.array(adr)
             self.hinge[arm] = np.array(hinge)
             names = scene.joint_names[arm]
-            self.jaw_idx[arm] = next((names.index(j) for j in JAW_JOINTS if j in names), None)
+            self.jaw_idx[arm] = next((names.index(j) for j in self.jaw_joints if j in names), None)
         self.fk = mujoco.MjData(m)
         self.tracker = Tracker(scene.arms)
         self.ik_solves = 0
@@ -206,7 +208,7 @@ class Controller:
             tol = self.limit_tol * (hi - lo)
             excess = np.maximum(lo - qa, qa - hi)
             bad = excess > tol
-            jaw = [k for k, j in enumerate(seg.joints[arm]) if j in JAW_JOINTS]
+            jaw = [k for k, j in enumerate(seg.joints[arm]) if j in self.jaw_joints]
             bad[:, jaw] = False  # a jaw commanded past its stop (a GMR mean of a closed jaw dips below 0): clipped
             if bad.any():
                 i, j = map(int, np.argwhere(bad)[0])
