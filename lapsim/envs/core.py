@@ -375,24 +375,36 @@ class LapsimEnv(gymnasium.Env):
         if self._needs_reset:
             raise gymnasium.error.ResetNeeded(
                 "LapsimEnv.step: the episode has ended (or never started); call reset() before step()")
-        a = self._check_action(action)
-        s = self.scene
-        q = np.clip(self.targets() + a * self.action_scale, self._ranges[:, 0], self._ranges[:, 1])
-        for arm in self.arms:
-            s.set_targets(arm, q[self.arm_slices[arm]])
+        self.apply_action(action)
         events: list = []
         try:
-            if self.substep_callback is None:
-                events = s.step(self.frame_skip)
-            else:
-                for _ in range(self.frame_skip):
-                    self.substep_callback(s)
-                    events.extend(s.step(1))
+            self.advance(self.frame_skip, events)
         except SimulationUnstable as exc:
-            self._needs_reset = True
-            info = self._info(self._eval, events)
-            info.update(success=False, unstable=True, unstable_reason=str(exc.reason or "unstable"), message=str(exc))
-            return self._last_obs.copy(), 0.0, True, False, info
+            obs, info = self.unstable(exc, events)
+            return obs, 0.0, True, False, info
+        obs, reward, terminated, info = self.conclude(events)
+        return obs, reward, terminated, False, info
+
+    # The three parts of a step, for interfaces that drive the physics themselves (lapsim.envs.dm_control)
+    def apply_action(self, action) -> None:
+        """Check ``action`` (clipping it into [-1, 1]) and move the joint targets by it."""
+        a = self._check_action(action)
+        q = np.clip(self.targets() + a * self.action_scale, self._ranges[:, 0], self._ranges[:, 1])
+        for arm in self.arms:
+            self.scene.set_targets(arm, q[self.arm_slices[arm]])
+
+    def advance(self, n: int, events: list) -> None:
+        """``n`` physics steps (``substep_callback`` before each), their events appended to ``events``;
+        raises :class:`lapsim.errors.SimulationUnstable` as the scene does."""
+        if self.substep_callback is None:
+            events.extend(self.scene.step(n))
+        else:
+            for _ in range(n):
+                self.substep_callback(self.scene)
+                events.extend(self.scene.step(1))
+
+    def conclude(self, events: list) -> tuple[np.ndarray, float, bool, dict]:
+        """After the physics steps of a control step: (observation, reward, terminated, info)."""
         was_success = self._success
         ev = self._progress_def.evaluate()
         self._success = ev.progress == 1.0
@@ -405,7 +417,14 @@ class LapsimEnv(gymnasium.Env):
         terminated = bool(self._success)
         if terminated:
             self._needs_reset = True
-        return obs.copy(), reward, terminated, False, self._info(ev, events)
+        return obs.copy(), reward, terminated, self._info(ev, events)
+
+    def unstable(self, exc: SimulationUnstable, events: list) -> tuple[np.ndarray, dict]:
+        """The episode ends on an unstable physics state: (the last valid observation, info)."""
+        self._needs_reset = True
+        info = self._info(self._eval, events)
+        info.update(success=False, unstable=True, unstable_reason=str(exc.reason or "unstable"), message=str(exc))
+        return self._last_obs.copy(), info
 
     def render(self):
         if self.render_mode is None:
