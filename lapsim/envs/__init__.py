@@ -27,6 +27,10 @@ In processes that have not imported :mod:`lapsim.envs` (e.g. the workers of
 ``gymnasium.vector.AsyncVectorEnv(..., context="spawn")``) write the id as
 ``"lapsim.envs:lapsim/TissueDivision-v0"``: gymnasium imports the module first.
 
+The same four tasks for dm_control / dm_env users: :func:`lapsim.envs.dm_control.load` (``load("pin_transfer",
+seed=0)``) returns a ``dm_control.rl.control.Environment`` whose action and observation specs are these
+spaces (the observation split into its named parts), with the same reward and episode ends.
+
 Policies that play the tasks' scripted oracles or a joint trajectory through an environment are in
 :mod:`lapsim.envs.policies`; the task features and the progress potential in :mod:`lapsim.envs.features`.
 """
