@@ -24,8 +24,12 @@ def _machine() -> dict:
 
 
 def run_benchmarks(suite: str = "all", out: str = "bench-results.json", quick: bool = False,
-                   seconds: float = 2.0) -> int:
+                   seconds: float = 2.0, seeds: int | None = None, tasks: list[str] | None = None,
+                   workers: int | None = None) -> int:
+    """Run ``suite`` (sim, record, learn, tasks or all), print the tables, write ``out``. Exit status 1
+    when a task check fails (suite ``tasks``), else 0."""
     result: dict = {"machine": _machine(), "started": time.strftime("%Y-%m-%dT%H:%M:%S"), "quick": quick}
+    status = 0
     if suite in ("sim", "all"):
         from lapsim.bench import sim
 
@@ -50,6 +54,19 @@ def run_benchmarks(suite: str = "all", out: str = "bench-results.json", quick: b
         print_table(rows, LEARN_COLUMNS)
         print()
         result["learn"] = rows
+    if suite in ("tasks", "all"):
+        from lapsim.bench import tasks as task_bench
+
+        n = seeds if seeds is not None else (6 if quick else 50)
+        rows = task_bench.run(seeds=n, tasks=tasks, workers=workers)
+        print(f"Task oracles over {n} seeds (subjects S1/S2/S3 in turn, variability on, jittered scenes)")
+        print_table(rows, task_bench.COLUMNS, task_bench.HEADERS)
+        checks = [dict(c, task=r["task"], ok="n/a" if c["ok"] is None else c["ok"]) for r in rows for c in r["checks"]]
+        print_table(checks, task_bench.CHECK_COLUMNS)
+        print()
+        result["tasks"] = {"seeds": n, "rows": rows}
+        if any(c["ok"] is False for c in checks):
+            status = 1
     atomic_write_json(out, result)
     print(f"wrote {out}")
-    return 0
+    return status

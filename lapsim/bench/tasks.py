@@ -8,7 +8,8 @@ own rate. Each success criterion is read from the physics state at the end of th
 the task's own verdict (``Task.success``), so a failure names what went wrong.
 
 Each task's row of checks (``CHECKS``) states a property over the whole run with its threshold; the
-suite's exit status is 1 when one fails.
+suite's exit status is 1 when one fails. The statistics of the subjects need at least
+``MIN_SEEDS_FOR_STATISTICS`` seeds; on fewer they are reported, not judged.
 """
 
 from __future__ import annotations
@@ -126,13 +127,19 @@ def perform_seed(task_name: str, seed: int) -> dict:
 
 
 # ------------------------------------------------------------------------------------------ the checks
-def _check(name: str, value: float, rule: str, ok: bool) -> dict:
-    return {"check": name, "value": float(value), "rule": rule, "ok": bool(ok)}
+#: the statistics of the subjects (missed grasps, spreads, swing) are judged from this many seeds on;
+#: below, their values are reported with ``ok`` None
+MIN_SEEDS_FOR_STATISTICS = 20
+
+
+def _check(name: str, value: float, rule: str, ok: bool, applies: bool = True) -> dict:
+    return {"check": name, "value": float(value), "rule": rule, "ok": bool(ok) if applies else None}
 
 
 def checks(task_name: str, runs: list[dict]) -> list[dict]:
     """The task's statistical properties over ``runs`` (the former 50-seed tests), each with its rule."""
     n = len(runs)
+    stats = n >= MIN_SEEDS_FOR_STATISTICS
     ok = [r for r in runs if r["success"]]
     out = [_check("success rate", len(ok) / max(n, 1), f">= {MIN_SUCCESS_RATE:.0%}",
                   len(ok) >= np.ceil(MIN_SUCCESS_RATE * n))]
@@ -144,20 +151,20 @@ def checks(task_name: str, runs: list[dict]) -> list[dict]:
     retried = [r for r in done if r["closings"] > r["grasps"]]
     if task_name in MISSED_GRASPS:  # missed grasps and retries happen; nearly all of those still succeed
         want = max(1, int(round(MISSED_GRASPS[task_name][0] * n / 50)))
-        out.append(_check("performances with a missed grasp", len(retried), f">= {want}", len(retried) >= want))
+        out.append(_check("performances with a missed grasp", len(retried), f">= {want}", len(retried) >= want, stats))
         if retried:
             good = sum(r["success"] for r in retried)
-            out.append(_check("of those, succeeded", good, f">= {len(retried) - 1}", good >= len(retried) - 1))
+            out.append(_check("of those, succeeded", good, f">= {len(retried) - 1}", good >= len(retried) - 1, stats))
     if task_name in SUBTASK_VARIATION and len(done) >= 2:  # every subtask's duration varies
         durs = np.array([r["subtask_s"] for r in done])
         cv = float(np.min(durs.std(axis=0) / np.maximum(durs.mean(axis=0), 1e-9)))
         lim = SUBTASK_VARIATION[task_name]
-        out.append(_check("least subtask-duration variation (sd/mean)", cv, f"> {lim:g}", cv > lim))
+        out.append(_check("least subtask-duration variation (sd/mean)", cv, f"> {lim:g}", cv > lim, stats))
     robot = get_task(task_name).robot
     by = {s: [r["swing"] for r in done if r["subject"] == s] for s in SUBJECTS}
     if robot == "laptrainer" and by["S2"] and by["S3"]:  # the papers: S2 controls the swing more closely
         ratio = float(np.max(np.mean(by["S2"], axis=0) / np.mean(by["S3"], axis=0)))
-        out.append(_check("swing span S2/S3 (worse arm)", ratio, "< 0.9", ratio < 0.9))
+        out.append(_check("swing span S2/S3 (worse arm)", ratio, "< 0.9", ratio < 0.9, stats))
     return out
 
 
@@ -171,14 +178,14 @@ def summarise(task_name: str, runs: list[dict]) -> dict:
     unfinished = sum(1 for r in runs if not r.get("finished", False))
     result = checks(task_name, runs)
     return {"task": task_name, "n": n, "successes": len(ok), "success": f"{len(ok)}/{n}",
-            "time_mean_s": float(times.mean()) if ok else float("nan"),
-            "time_sd_s": float(times.std(ddof=1)) if len(ok) > 1 else float("nan"),
+            "time_mean_s": float(times.mean()) if ok else None,
+            "time_sd_s": float(times.std(ddof=1)) if len(ok) > 1 else None,
             "time": f"{times.mean():.1f} +- {times.std(ddof=1) if len(ok) > 1 else 0.0:.1f}" if ok else "-",
-            "wall_s_per_run": float(np.mean([r["wall_s"] for r in runs])) if runs else float("nan"),
+            "wall_s_per_run": float(np.mean([r["wall_s"] for r in runs])) if runs else None,
             "unfinished": unfinished,
             "criterion_failures": failed,
             "failures": ", ".join(f"{c}: {k}" for c, k in failed.items() if k) or "-",
-            "failed_checks": ", ".join(c["check"] for c in result if not c["ok"]) or "-",
+            "failed_checks": ", ".join(c["check"] for c in result if c["ok"] is False) or "-",
             "checks": result,
             "runs": runs}
 

@@ -6,15 +6,39 @@ import argparse
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("suite", nargs="?", choices=["sim", "record", "learn", "all"], default="all",
+    parser.add_argument("suite", nargs="?", choices=["sim", "record", "learn", "tasks", "all"], default="all",
                         help="which benchmarks (default: %(default)s)")
     parser.add_argument("--out", default="bench-results.json", help="JSON file to write (default: %(default)s)")
     parser.add_argument("--quick", action="store_true", help="smaller sizes, for a fast look")
     parser.add_argument("--seconds", type=float, default=2.0,
                         help="simulated seconds per scene measurement (default: %(default)s)")
+    parser.add_argument("--seeds", type=_positive_int, default=None,
+                        help="tasks suite: performances per task (default: 50; 6 with --quick)")
+    parser.add_argument("--task", action="append", dest="tasks", metavar="NAME",
+                        help="tasks suite: only this task (repeatable; default: every task)")
+    parser.add_argument("--workers", type=_positive_int, default=None,
+                        help="tasks suite: worker processes (default: up to 2)")
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text!r} must be at least 1")
+    return value
 
 
 def run(args: argparse.Namespace) -> int:
     from lapsim.bench.runner import run_benchmarks
 
-    return run_benchmarks(args.suite, out=args.out, quick=args.quick, seconds=args.seconds)
+    if args.tasks:
+        from lapsim.errors import LapsimError
+        from lapsim.tasks import task_names
+
+        unknown = [t for t in args.tasks if t not in task_names()]
+        if unknown:
+            raise LapsimError(f"unknown task {unknown[0]!r}; tasks: {', '.join(task_names())}")
+    return run_benchmarks(args.suite, out=args.out, quick=args.quick, seconds=args.seconds, seeds=args.seeds,
+                          tasks=args.tasks, workers=args.workers)
