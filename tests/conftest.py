@@ -8,6 +8,8 @@
 - :func:`recorded_set`: a session-wide cache of small sets recorded by the real tasks and synthetic
   subjects (``recorded_set("tissue_division", 5)``), so test files that fit models on recorded
   demonstrations share one recording per worker process instead of recording their own.
+- :func:`oracle_run`: the quick performances of every task (``QUICK_SEEDS``) with a log of the physics,
+  shared by the task contract (test_contract_tasks.py) and the task files (test_task_*.py).
 """
 
 from __future__ import annotations
@@ -76,23 +78,36 @@ def make_synthetic_demo():
 
 
 _RECORDED: dict[tuple, object] = {}
+#: every recorded set is recorded with at least this many demonstrations; a smaller one is its first n
+#: (demonstration i of a set depends only on the set's seed and i: lapsim.record.demo_seed)
+RECORDED_SIZE = 5
 
 
 @pytest.fixture(scope="session")
 def recorded_set(tmp_path_factory):
-    """``recorded_set(task, n, subject="S1", seed=0)``: the :class:`lapsim.demos.DemoSet` of ``n``
+    """``recorded_set(task, n, subject="S1", seed=0)``: a :class:`lapsim.demos.DemoSet` of ``n``
     successful demonstrations recorded by ``lapsim.record.produce.record_task`` (nominal scene, two
-    recorder workers), recorded once per session and worker process. Treat it as read-only."""
+    recorder workers): the first ``n`` of one set of ``max(n, RECORDED_SIZE)`` recorded once per session
+    and worker process, so the test files that fit models on recorded demonstrations share it. Treat it
+    as read-only."""
+    import copy
+
     from lapsim.demos import load_set
     from lapsim.record.produce import record_task
 
     def get(task: str, n: int, subject: str = "S1", seed: int = 0):
-        key = (task, int(n), subject, int(seed))
+        size = max(int(n), RECORDED_SIZE)
+        key = (task, size, subject, int(seed))
         if key not in _RECORDED:
-            out = tmp_path_factory.mktemp("recorded") / f"{task}_{n}_{subject}_{seed}"
-            record_task(task, n, out, subject_name=subject, seed=seed, workers=2, progress=False)
+            out = tmp_path_factory.mktemp("recorded") / f"{task}_{size}_{subject}_{seed}"
+            record_task(task, size, out, subject_name=subject, seed=seed, workers=2, progress=False)
             _RECORDED[key] = load_set(out)
-        return _RECORDED[key]
+        full = _RECORDED[key]
+        if n == size:
+            return full
+        part = copy.copy(full)
+        part.demos = full.demos[:n]
+        return part
 
     return get
 

@@ -10,22 +10,20 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import lapsim.envs  # noqa: F401  (registers the ids)
-from lapsim.demos import load_set
 from lapsim.envs.guidance import GuidanceWrapper, ScriptedTrainee
 from lapsim.errors import LapsimError
 from lapsim.learn.gmr import GMRModel
-from lapsim.record.produce import record_task
 
 #: joint-target bias of the trainee (rad, m), joint order left/{pitch,yaw,insertion,roll,handle}, right/...:
 #: enough to make the scripted grasp and cut miss (a few millimetres at the tips)
 BIAS = np.array([0.03, -0.03, 0.004, 0.0, 0.0, -0.03, 0.03, 0.004, 0.0, 0.0])
 
+pytestmark = pytest.mark.xdist_group("recorded_set")  # one worker records the shared set (conftest.py)
+
 
 @pytest.fixture(scope="module")
-def models(tmp_path_factory):
-    out = tmp_path_factory.mktemp("tissue_demos")
-    record_task("tissue_division", 5, out, subject_name="S1", seed=0, workers=2, progress=False)
-    ds = load_set(out)
+def models(recorded_set):
+    ds = recorded_set("tissue_division", 5)  # the shared recorded set (conftest.py)
     return {arm: GMRModel().fit_demoset(ds, arm=arm, space="joint") for arm in ds.arms}
 
 

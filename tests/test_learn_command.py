@@ -16,6 +16,8 @@ from lapsim.demos import Demonstration, save_demo, write_manifest
 from lapsim.errors import LapsimError
 from lapsim.commands.learn import add_learn_arguments, learn, read_csv, run_learn
 
+from conftest import synthetic_demo
+
 ARMS = ("left", "right")
 JOINTS = tuple(f"{a}/{j}" for a in ARMS for j in ("pitch", "yaw", "insertion", "roll", "handle"))
 UNITS = tuple("m" if j.endswith("insertion") else "rad" for j in JOINTS)
@@ -24,35 +26,9 @@ RATE = 10.0
 PNG = b"\x89PNG\r\n\x1a\n"
 
 
-def template(u: np.ndarray, arm: int) -> np.ndarray:
-    """The known motion of one arm at phase u in [0, 1]: (T, 5) joints."""
-    s = 1.0 if arm == 0 else -1.0
-    return np.stack([0.3 * s * np.sin(2 * np.pi * u), 0.2 * np.cos(np.pi * u), 0.03 * u + 0.01 * arm,
-                     0.5 * s * u**2, 0.4 / (1 + np.exp(-(u - 0.55) * 25))], axis=1)
-
-
 def make_demo(seed: int, T: int, constant: bool = False) -> Demonstration:
-    rng = np.random.default_rng(seed)
-    t = np.arange(T) / RATE
-    s = np.linspace(0, 1, T)
-    a = rng.uniform(-0.15, 0.15)
-    u = np.clip(s + a * s * (1 - s), 0, 1)  # a monotone time warp
-    q = np.concatenate([template(u, 0), template(u, 1)], axis=1) + rng.normal(0, 0.004, (T, len(JOINTS)))
-    if constant:
-        q = np.zeros_like(q)
-    pos = np.stack([np.stack([0.05 * np.sin(q[:, 5 * k]) + 0.02 * k, 0.05 * np.cos(q[:, 5 * k + 1]),
-                              q[:, 5 * k + 2]], axis=1) for k in range(2)], axis=1)
-    ang = q[:, [3, 8]]
-    quat = np.stack([np.cos(ang / 2), np.zeros_like(ang), np.zeros_like(ang), np.sin(ang / 2)], axis=-1)
-    lin = np.gradient(pos, t, axis=0)
-    angvel = np.zeros((T, 2, 3))
-    angvel[:, :, 2] = np.gradient(ang, t, axis=0)
-    label = np.searchsorted([1 / 3, 2 / 3], u, side="right").astype(np.int64)
-    return Demonstration(t=t, qpos=q, qvel=np.gradient(q, t, axis=0), jaw=np.abs(q[:, [4, 9]]), tip_pos=pos,
-                         tip_quat=quat, tip_linvel=lin, tip_angvel=angvel, master_pos=pos, master_quat=quat,
-                         clutch=np.zeros((T, 2), dtype=bool), label=label, events=[], success=True,
-                         meta={"task": "synthetic_task", "seed": seed}, name=f"demo_{seed}", joint_names=JOINTS,
-                         arms=ARMS)
+    """The shared synthetic trainer demonstration (tests/conftest.py), labels at 1/3 and 2/3 of the motion."""
+    return synthetic_demo(seed, T, constant=constant, rate=RATE)
 
 
 def write_synthetic_set(directory: Path, n: int = 6, lengths=(90, 110), automatable=(False, True, False),

@@ -16,7 +16,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lapsim.demos import load_set
 from lapsim.errors import LapsimError
 from lapsim.learn.gmr import GMRModel
 from lapsim.commands.replay import add_replay_arguments, run_replay
@@ -26,15 +25,13 @@ from lapsim.replay import (
 )
 from lapsim.tasks import get_task
 
+pytestmark = pytest.mark.xdist_group("recorded_set")  # one worker records the shared set (conftest.py)
+
 
 @pytest.fixture(scope="session")
-def td_set(tmp_path_factory):
-    """Three recorded tissue-division demonstrations on the nominal scene."""
-    from lapsim.record.produce import record_task
-
-    out = tmp_path_factory.mktemp("replay") / "td3"
-    record_task("tissue_division", 3, out, subject_name="S1", seed=0, workers=1, progress=False)
-    return load_set(out)
+def td_set(recorded_set):
+    """Three recorded tissue-division demonstrations on the nominal scene (the shared set, conftest.py)."""
+    return recorded_set("tissue_division", 3)
 
 
 @pytest.fixture(scope="session")

@@ -16,7 +16,9 @@ import pytest
 
 from lapsim.demos import Demonstration, load_set, save_demo, write_manifest
 from lapsim.errors import LapsimError
-from lapsim.learn import reproduce as R
+from lapsim.commands.reproduce import learning as R
+
+from conftest import synthetic_demo
 
 ARMS = ("left", "right")
 JOINTS = tuple(f"{a}/{j}" for a in ARMS for j in ("pitch", "yaw", "insertion", "roll", "handle"))
@@ -26,26 +28,10 @@ PNG = b"\x89PNG\r\n\x1a\n"
 
 
 def make_demo(seed: int, T: int, constant: bool = False) -> Demonstration:
-    """A two-arm demonstration: a known joint template under a random monotone time warp, plus noise."""
-    rng = np.random.default_rng(seed)
-    t = np.arange(T) / RATE
-    s = np.linspace(0, 1, T)
-    u = np.clip(s + rng.uniform(-0.15, 0.15) * s * (1 - s), 0, 1)
-    arm = [np.stack([0.3 * g * np.sin(2 * np.pi * u), 0.2 * np.cos(np.pi * u), 0.03 * u, 0.5 * g * u**2,
-                     0.4 / (1 + np.exp(-(u - 0.55) * 25))], axis=1) for g in (1.0, -1.0)]
-    q = np.concatenate(arm, axis=1) + rng.normal(0, 0.004, (T, 10))
-    if constant:
-        q = np.zeros_like(q)
-    pos = np.stack([np.stack([0.05 * np.sin(q[:, 5 * k]), 0.05 * np.cos(q[:, 5 * k + 1]), q[:, 5 * k + 2]], axis=1)
-                    for k in range(2)], axis=1)
-    ang = q[:, [3, 8]]
-    quat = np.stack([np.cos(ang / 2), np.sin(ang / 2), np.zeros_like(ang), np.zeros_like(ang)], axis=-1)
-    label = np.searchsorted([0.4, 0.7], u, side="right").astype(np.int64)
-    return Demonstration(t=t, qpos=q, qvel=np.gradient(q, t, axis=0), jaw=np.abs(q[:, [4, 9]]), tip_pos=pos,
-                         tip_quat=quat, tip_linvel=np.gradient(pos, t, axis=0), tip_angvel=np.zeros((T, 2, 3)),
-                         master_pos=pos, master_quat=quat, clutch=np.zeros((T, 2), dtype=bool), label=label,
-                         events=[], success=True, meta={"task": "synthetic_task"}, name=f"d{seed}",
-                         joint_names=JOINTS, arms=ARMS)
+    """The shared synthetic trainer demonstration (tests/conftest.py): a known joint template under a random
+    monotone time warp, plus noise; labels at 0.4 and 0.7 of the motion, roll about x, no arm offsets."""
+    return synthetic_demo(seed, T, constant=constant, rate=RATE, labels=(0.4, 0.7), roll_axis="x", arm_offset=0.0,
+                          tip_offset=0.0, name=f"d{seed}", meta={"task": "synthetic_task"})
 
 
 def write_set(directory: Path, n: int, lengths=(55, 65), constant: bool = False) -> Path:
