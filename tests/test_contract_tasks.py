@@ -24,6 +24,8 @@ from lapsim.sim import scene_names
 from lapsim.tasks import get_task, task_names
 
 TASKS = task_names()
+#: one worker per task: the tests of a task share its performances with tests/test_task_<name>.py
+BY_TASK = [pytest.param(name, marks=pytest.mark.xdist_group(name)) for name in TASKS]
 ROBOTS = {"laptrainer", "davinci"}
 
 
@@ -50,7 +52,7 @@ def test_task_definition(name):
 
 
 @pytest.mark.parametrize("seed", QUICK_SEEDS)
-@pytest.mark.parametrize("name", TASKS)
+@pytest.mark.parametrize("name", BY_TASK)
 def test_oracle_succeeds_with_every_criterion_met(name, seed, oracle_run):
     run = oracle_run(name, seed)
     task, scene, demo = run.task, run.scene, run.demo

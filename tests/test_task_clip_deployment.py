@@ -20,6 +20,8 @@ from lapsim.tasks.clip_deployment import ClipDeployment
 
 DEPLOY = 4
 
+pytestmark = pytest.mark.xdist_group("clip_deployment")  # one worker shares its performances (conftest.oracle_run)
+
 
 def ids(model, kind, names):
     out = np.array([mujoco.mj_name2id(model, kind, n) for n in names])

@@ -19,6 +19,8 @@ from lapsim.operators.subjects import Operator, subject
 from lapsim.tasks.base import perform
 from lapsim.tasks.pin_transfer import PinTransfer
 
+pytestmark = pytest.mark.xdist_group("pin_transfer")  # one worker shares its performances (conftest.oracle_run)
+
 
 #: Table I of Padoy & Hager, typed from the paper (the star marks the automated subtasks)
 TABLE_I = [("Grab pin1 from East", False), ("Move pin1 to North", True), ("Pin pin1", False),

@@ -22,6 +22,8 @@ from lapsim.sim.task_proxies import NeedlePassDetector
 from lapsim.tasks.base import perform
 from lapsim.tasks.running_suture import RunningSuture
 
+pytestmark = pytest.mark.xdist_group("running_suture")  # one worker shares its performances (conftest.oracle_run)
+
 
 #: Table II of Padoy & Hager, typed from the paper (the star marks the automated subtasks)
 TABLE_II = [

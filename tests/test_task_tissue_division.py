@@ -21,6 +21,8 @@ from lapsim.tasks.tissue_division import TissueDivision
 
 DIVIDE = 4
 
+pytestmark = pytest.mark.xdist_group("tissue_division")  # one worker shares its performances (conftest.oracle_run)
+
 
 def run(seed: int, name: str, task=None, jitter=True, rate=None):
     task = task or TissueDivision()
