@@ -88,6 +88,14 @@ def test_save_load_round_trip_through_learn_load(cls, tmp_path):
     assert back.save(tmp_path / "again.npz").read_bytes() == path.read_bytes()
 
 
+@pytest.mark.parametrize("cls", ESTIMATORS)
+def test_two_fits_with_the_same_seed_save_the_same_bytes(cls, tmp_path):
+    """A model file depends on the data, the parameters and the seed only (no timings, no clock)."""
+    a = _fitted(cls).save(tmp_path / "a.npz").read_bytes()
+    b = _fitted(cls).save(tmp_path / "b.npz").read_bytes()
+    assert a == b
+
+
 BAD = {
     GMRModel: ("variance", 1.5),
     KeypointModel: ("n_symbols", 1),

@@ -425,7 +425,7 @@ def test_save_load_round_trip(model, tmp_path):
         np.testing.assert_array_equal(getattr(back, name), getattr(model, name))
     for a, b in zip(back.initial_keypoints_, model.initial_keypoints_):
         np.testing.assert_array_equal(a, b)
-    assert back.n_states_ == model.n_states_ and back.timings_ == model.timings_
+    assert back.n_states_ == model.n_states_ and back.timings_ == {}
     assert back.nan_reports_ == model.nan_reports_
     np.testing.assert_allclose(back.generalized_time_, model.generalized_time_)
     with np.load(path, allow_pickle=False) as npz:  # plain data

@@ -264,7 +264,7 @@ class GMRModel(Estimator):
     _fitted_meta = {
         "K": "K_", "n_modes": "n_modes_", "h0": "h0_", "reference_index": "reference_index_",
         "dim_names": "dim_names_", "dim_units": "dim_units_", "dropped": "dropped_", "converged": "converged_",
-        "n_iter": "n_iter_", "timings": "timings_", "n_features_in": "n_features_in_",
+        "n_iter": "n_iter_", "n_features_in": "n_features_in_",
     }
 
     def __init__(self, primitives: str = "adaptive", n_components: int | None = None, pca: bool = True,
@@ -545,7 +545,9 @@ class GMRModel(Estimator):
 
     # -- persistence -----------------------------------------------------------------------------------
     def _restore(self) -> None:
-        """After :meth:`load`: predict works; ``aligned_`` and ``labels_`` are not stored."""
+        """After :meth:`load`: predict works; ``aligned_``, ``labels_`` and ``timings_`` (of the fit run, so that a
+        model file's bytes depend only on the data, the parameters and the seed) are not stored."""
+        self.timings_ = {}
         K, D = int(self.K_), int(self.n_features_in_)
         if self.priors_.shape != (K,) or self.means_.shape != (K, 1 + D) or \
                 self.covariances_.shape != (K, 1 + D, 1 + D):

@@ -84,7 +84,7 @@ _RAGGED_ATTRS = ("initial_keypoints_",)
 _SCALAR_ATTRS = (
     "n_demos_", "n_features_in_", "n_samples_avg_", "n_states_", "min_distortion_index_", "reference_index_",
     "hmm_n_iter_", "smoothing_lam_", "smoothing_rate_", "rate_", "feature_names_", "space_", "arm_",
-    "reference_quat_", "timings_", "nan_reports_",
+    "reference_quat_", "nan_reports_",
 )
 
 
@@ -135,6 +135,11 @@ class KeypointModel(Estimator):
     _fitted_ragged = {name: name for name in _RAGGED_ATTRS}
     _fitted_meta = {name: name for name in _SCALAR_ATTRS}
     _meta_section = "fitted"
+
+    def _restore(self) -> None:
+        """After :meth:`load`: ``timings_`` describe the fit run and are not stored (a model file's bytes depend
+        only on the data, the parameters and the seed)."""
+        self.timings_ = {}
 
     def __init__(self, n_keypoint_clusters: int = 64, n_symbols: int = 256, pca: bool = True,
                  n_components: int | None = None, smoothing: float = 0.975, smoothing_lam: float | None = None,
