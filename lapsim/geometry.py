@@ -450,48 +450,31 @@ def mj_quat2mat(q) -> np.ndarray:
 
 
 def _mj_mat2quat_one(m: list) -> list:
-    if not all(map(math.isfinite, m)) or (m[0] + m[4] + m[8] <= 0 and min(
+    finite = all(map(math.isfinite, m))
+    if not finite or (m[0] + m[4] + m[8] <= 0 and min(
             abs(1 + m[0] - m[4] - m[8]), abs(1 - m[0] + m[4] - m[8]), abs(1 - m[0] - m[4] + m[8])) == 0):
         with np.errstate(all="ignore"):  # C arithmetic on the odd input: NaN/inf, no exception
-            return [float(c) for c in _mj_mat2quat_c(np.array(m, dtype=np.float64))]
-    m0, m1, m2, m3, m4, m5, m6, m7, m8 = m
-    if m0 + m4 + m8 > 0:
-        a = 0.5 * math.sqrt(1 + m0 + m4 + m8)
-        q = [a, 0.25 * (m7 - m5) / a, 0.25 * (m2 - m6) / a, 0.25 * (m3 - m1) / a]
-    elif m0 > m4 and m0 > m8:
-        a = 0.5 * math.sqrt(1 + m0 - m4 - m8)
-        q = [0.25 * (m7 - m5) / a, a, 0.25 * (m1 + m3) / a, 0.25 * (m2 + m6) / a]
-    elif m4 > m8:
-        a = 0.5 * math.sqrt(1 - m0 + m4 - m8)
-        q = [0.25 * (m2 - m6) / a, 0.25 * (m1 + m3) / a, a, 0.25 * (m5 + m7) / a]
-    else:
-        a = 0.5 * math.sqrt(1 - m0 - m4 + m8)
-        q = [0.25 * (m3 - m1) / a, 0.25 * (m2 + m6) / a, 0.25 * (m5 + m7) / a, a]
-    norm = math.sqrt((q[0] * q[0] + q[1] * q[1]) + (q[2] * q[2] + q[3] * q[3]))
-    if norm < _MJ_MINVAL:
-        return [1.0, 0.0, 0.0, 0.0]
-    if abs(norm - 1) > _MJ_MINVAL:
-        inv = 1 / norm
-        q = [c * inv for c in q]
-    return q
+            return [float(c) for c in _mj_mat2quat_rows(list(np.array(m, dtype=np.float64)), np.sqrt)]
+    return _mj_mat2quat_rows(m, math.sqrt)
 
 
-def _mj_mat2quat_c(m: np.ndarray) -> list:
-    """:func:`_mj_mat2quat_one` in numpy scalars (IEEE division by zero and sqrt of negatives)."""
+def _mj_mat2quat_rows(m: list, sqrt) -> list:
+    """MuJoCo's branches of mat2Quat, in its order of operations; ``sqrt``: math.sqrt on Python floats, or
+    np.sqrt on numpy scalars (IEEE division by zero and square roots of negatives, as in C)."""
     m0, m1, m2, m3, m4, m5, m6, m7, m8 = m
     if m0 + m4 + m8 > 0:
-        a = 0.5 * np.sqrt(1 + m0 + m4 + m8)
+        a = 0.5 * sqrt(1 + m0 + m4 + m8)
         q = [a, 0.25 * (m7 - m5) / a, 0.25 * (m2 - m6) / a, 0.25 * (m3 - m1) / a]
     elif m0 > m4 and m0 > m8:
-        a = 0.5 * np.sqrt(1 + m0 - m4 - m8)
+        a = 0.5 * sqrt(1 + m0 - m4 - m8)
         q = [0.25 * (m7 - m5) / a, a, 0.25 * (m1 + m3) / a, 0.25 * (m2 + m6) / a]
     elif m4 > m8:
-        a = 0.5 * np.sqrt(1 - m0 + m4 - m8)
+        a = 0.5 * sqrt(1 - m0 + m4 - m8)
         q = [0.25 * (m2 - m6) / a, 0.25 * (m1 + m3) / a, a, 0.25 * (m5 + m7) / a]
     else:
-        a = 0.5 * np.sqrt(1 - m0 - m4 + m8)
+        a = 0.5 * sqrt(1 - m0 - m4 + m8)
         q = [0.25 * (m3 - m1) / a, 0.25 * (m2 + m6) / a, 0.25 * (m5 + m7) / a, a]
-    norm = np.sqrt((q[0] * q[0] + q[1] * q[1]) + (q[2] * q[2] + q[3] * q[3]))
+    norm = sqrt((q[0] * q[0] + q[1] * q[1]) + (q[2] * q[2] + q[3] * q[3]))
     if norm < _MJ_MINVAL:
         return [1.0, 0.0, 0.0, 0.0]
     if abs(norm - 1) > _MJ_MINVAL:
