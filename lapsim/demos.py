@@ -27,11 +27,21 @@ from lapsim.io import atomic_write_bytes, atomic_write_json, json_ready, load_js
 __all__ = [
     "FILE_FIELDS", "JOINT_UNITS", "MANIFEST_NAME", "SCHEMA_VERSION", "DemoSet", "Demonstration", "Event",
     "build_manifest", "demo_to_arrays", "load_demo", "load_set", "npz_bytes", "read_manifest", "save_demo",
-    "write_manifest",
+    "shipped_sets_dir", "write_manifest",
 ]
 
 SCHEMA_VERSION = 1
 MANIFEST_NAME = "manifest.json"
+
+
+def shipped_sets_dir() -> Path:
+    """The folder of the shipped demonstration sets: ``$LAPSIM_DEMOS`` if set, else the repository's ``demos/``."""
+    override = os.environ.get("LAPSIM_DEMOS")
+    if override:
+        return Path(override)
+    return Path(__file__).resolve().parents[1] / "demos"
+
+
 JOINT_UNITS = ("rad", "m")
 QUAT_TOLERANCE = 1e-4  # |‖q‖ - 1| allowed in a file (float32 storage rounds at ~1e-7)
 

@@ -52,3 +52,20 @@ def test_scenes_table_lists_every_scene_with_its_dof(capsys):
 def test_record_refuses_bad_arguments_cleanly(tmp_path, capsys):
     assert main(["record", "pin_transfer", "--n", "0", "--out", str(tmp_path / "x")]) == 2
     assert "--n" in capsys.readouterr().err
+
+
+def test_default_sets_are_the_shipped_ones_from_any_folder(tmp_path, monkeypatch):
+    """The commands find the shipped sets through lapsim.demos.shipped_sets_dir, not the working folder."""
+    from pathlib import Path
+
+    from lapsim.commands.reproduce.learning import shipped_set
+    from lapsim.demos import MANIFEST_NAME, shipped_sets_dir
+
+    monkeypatch.chdir(tmp_path)
+    repo_demos = Path(__file__).resolve().parents[1] / "demos"
+    assert shipped_sets_dir() == repo_demos
+    parser = build_parser()
+    assert Path(parser.parse_args(["demo"]).demos) == repo_demos
+    hmc = parser.parse_args(["reproduce", "hmc-table"])
+    for path in (hmc.pin_set, hmc.suture_set, shipped_set("tissue_division")):
+        assert (Path(path) / MANIFEST_NAME).is_file(), path

@@ -22,11 +22,11 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from lapsim.demos import shipped_sets_dir
 from lapsim.errors import LapsimError
 from lapsim.io import atomic_write_json, json_ready
 from lapsim.report import format_table
 
-REPO = Path(__file__).resolve().parents[1]
 
 #: the shipped sets: folder -> (task, subject, n, seed)
 SHIPPED = {
@@ -42,7 +42,7 @@ REPLAY_SETS = {"tissue_division": "tissue_division", "clip_deployment": "clip_de
 
 def add_demo_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="lapsim-out", help="output folder (created; default: %(default)s)")
-    p.add_argument("--demos", default=str(REPO / "demos"), help="folder of the demonstration sets "
+    p.add_argument("--demos", default=str(shipped_sets_dir()), help="folder of the demonstration sets "
                                                                 "(default: the shipped ones)")
     p.add_argument("--replays", type=int, default=3,
                    help="perturbed initial conditions per task replay (default: %(default)s; "

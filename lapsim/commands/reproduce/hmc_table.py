@@ -41,6 +41,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from lapsim.demos import shipped_sets_dir
 from lapsim.errors import LapsimError
 from lapsim.io import json_ready
 
@@ -52,7 +53,7 @@ PAPER = {
                        "reduction": 1.3, "time": 64.0},
 }
 TASKS = ("pin_transfer", "running_suture")
-DEFAULT_SETS = {"pin_transfer": "demos/pin_transfer", "running_suture": "demos/running_suture"}
+DEFAULT_SETS = ("pin_transfer", "running_suture")  # the shipped sets of these tasks (lapsim.demos.shipped_sets_dir)
 
 
 class _DeferredEnd:
@@ -268,7 +269,7 @@ def hmc_table(sets: dict[str, str] | None = None, *, protocol: str = "loo", max_
 
     if protocol not in ("loo", "new"):
         raise LapsimError(f"hmc-table: protocol must be 'loo' or 'new', got {protocol!r}")
-    sets = dict(DEFAULT_SETS if sets is None else sets)
+    sets = dict({t: shipped_sets_dir() / t for t in DEFAULT_SETS} if sets is None else sets)
     jobs: list[tuple[str, dict]] = []
     for task in tasks:
         if task not in PAPER:
@@ -383,9 +384,9 @@ def print_hmc_table(result: dict[str, Any]) -> None:
 # -------------------------------------------------------------------------------------------------- CLI
 def add_hmc_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """Options of ``lapsim reproduce hmc-table``."""
-    parser.add_argument("--pin-set", default=DEFAULT_SETS["pin_transfer"],
+    parser.add_argument("--pin-set", default=str(shipped_sets_dir() / "pin_transfer"),
                         help="demonstration set of the pin task (default: %(default)s)")
-    parser.add_argument("--suture-set", default=DEFAULT_SETS["running_suture"],
+    parser.add_argument("--suture-set", default=str(shipped_sets_dir() / "running_suture"),
                         help="demonstration set of the running suture (default: %(default)s)")
     parser.add_argument("--tasks", nargs="+", choices=TASKS, default=list(TASKS), help="tasks to run (default: both)")
     parser.add_argument("--protocol", choices=("loo", "new"), default="loo",

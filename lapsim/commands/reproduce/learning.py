@@ -32,6 +32,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from lapsim.demos import shipped_sets_dir
 from lapsim.errors import LapsimError
 from lapsim.io import atomic_write_bytes, json_ready
 
@@ -39,7 +40,6 @@ __all__ = ["EXPERIMENTS", "PAPER_GMM", "PAPER_KEYPOINTS", "add_reproduce_argumen
            "run_gmm_table", "gmm_table", "format_gmm_table", "add_keypoints_arguments", "run_keypoints",
            "keypoints_table", "format_keypoints_table", "shipped_set"]
 
-REPO_DEMOS = Path(__file__).resolve().parents[2] / "demos"
 
 # ---- the papers' own figures ---------------------------------------------------------------------------
 PAPER_GMM = {
@@ -75,7 +75,7 @@ KP_STAGES = ("preprocessing", "initial_keypoints", "hmm_discretization", "hmm_tr
 
 def shipped_set(name: str) -> Path:
     """The path of a shipped demonstration set (``demos/NAME`` of the repository)."""
-    return REPO_DEMOS / name
+    return shipped_sets_dir() / name
 
 
 def _progress(msg: str, enabled: bool) -> None:
