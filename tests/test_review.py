@@ -363,3 +363,15 @@ def test_command_line(demo_set, tmp_path, capsys):
     text = capsys.readouterr().out
     assert str(out) in text and "verified" in text
     assert {parts(e)[2] for e in rrd_entities(out) if e.startswith("/world/replay/")} == {"demo_0"}
+
+
+def test_an_episode_name_with_spaces_and_slashes_is_one_entity_part(tmp_path):
+    sc = load_scene(SCENE)
+    frames = [{"time": 0.01 * k, "qpos": sc.data.qpos.copy()} for k in range(2)]
+    out = tmp_path / "named.rrd"
+    with ReviewRecording(out, verify=True) as r:
+        log_episode(r.rec, sc, frames, name="replay tissue/division")
+    ents = rrd_entities(out)
+    assert ents["/plots/joints/left/replay\\ tissue\\/division"]["Scalars:scalars"] == 2
+    assert not any(e.startswith("/plots/joints/left/replay") and e.endswith("/division") and "\\/" not in e
+                   for e in ents)

@@ -181,7 +181,8 @@ def verify_rrd(path: str | os.PathLike, shown_as: str | os.PathLike | None = Non
         raise LapsimError(f"{where}: `rerun rrd verify` failed: {detail}")
 
 
-_CHUNK_LINE = re.compile(r"^Chunk\(\S+\) with (\d+) rows \([^)]*\) - (\S+) - data columns: \[(.*)\]\s*$")
+# the entity path may hold escaped spaces ("replay\ x"): everything between the two " - " separators
+_CHUNK_LINE = re.compile(r"^Chunk\(\S+\) with (\d+) rows \([^)]*\) - (.+?) - data columns: \[(.*)\]\s*$")
 
 
 def rrd_entities(path: str | os.PathLike, store: str = "Recording") -> dict[str, dict[str, int]]:

@@ -469,6 +469,7 @@ def log_episode(rec, scene, frames: Sequence[Mapping[str, Any]], *, name: str = 
     if isinstance(frames, Mapping) or isinstance(frames, (str, bytes)):
         raise LapsimError("log_episode: frames must be a list of dicts, one per step")
     frames = list(frames)
+    name = rr.escape_entity_path_part(str(name))  # one entity-path part, whatever the caller's name holds
     m, d = scene.model, scene.data
     logger = SceneLogger(rec, scene, root=root, camera="endoscope" if camera else None, camera_every=camera_every)
     if log_static:
