@@ -12,7 +12,8 @@ actuators never change, so every tool has the same kinematics and names.
 Naming (shared with the da Vinci model): joints and actuators ``{arm}/{joint}`` for ``arm`` in
 :data:`ARMS` and ``joint`` in :data:`JOINTS`; sites ``{arm}/rcm`` (the trocar fulcrum, world-fixed),
 ``{arm}/shaft`` (on the shaft axis, z toward the tip), ``{arm}/tip`` and ``{arm}/grasp``; bodies
-``{arm}/tool`` and ``{arm}/jaw``; camera ``endoscope``; task frame site ``task``. The installed tool of
+``{arm}/tool`` and ``{arm}/jaw``; cameras ``endoscope`` (the laparoscope, fovy 70 degrees, with the light
+``endoscope_light`` on its lens) and ``overview``; task frame site ``task``. The installed tool of
 each arm is recorded in the model text field ``{arm}/tool`` (see :func:`installed_tools`).
 
 The models folder is ``<repository>/models``; the environment variable ``LAPSIM_MODELS`` overrides it.

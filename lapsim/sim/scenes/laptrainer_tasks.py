@@ -51,6 +51,74 @@ _ANATOMY_RGBA = (0.35, 0.55, 0.3, 1.0)
 _LIVER_RGBA = (0.45, 0.16, 0.12, 1.0)
 _BASE_RGBA = (0.8, 0.65, 0.5, 1.0)
 _ZONE_RGBA = (0.25, 0.45, 0.95, 1.0)
+_DUCT_RGBA = (0.86, 0.8, 0.55, 1.0)     # the cystic duct: pale yellow-white, bile showing through
+_CLIP_RGBA = (0.93, 0.93, 0.97, 1.0)    # titanium clips: bright, to read against the duct
+_MEMBRANE_RGBA = (0.36, 0.5, 0.24, 1.0)  # the gallbladder wall's olive green
+
+# ------------------------------------------------------------------------- visual-only anatomy
+# Sizes of the organs drawn around the physical tissue (adult, typical values; Standring (ed.), Gray's
+# Anatomy, 41st ed., 2016, "Gallbladder and biliary tree"; Skandalakis' Surgical Anatomy, 2004, ch. 20):
+# gallbladder 7-10 cm long and 3-4 cm wide; cystic duct 2-4 cm long, 1-5 mm diameter; cystic artery
+# 1-2 mm diameter; common bile duct 6-8 mm diameter. The liver is drawn as the edge of its right lobe.
+#: gallbladder drawn 76 x 34 mm (semi-axes)
+GALLBLADDER_VISUAL_SEMI_AXES = (0.017, 0.017, 0.038)
+#: cystic artery radius (1.8 mm diameter)
+CYSTIC_ARTERY_RADIUS = 0.0009
+#: common bile duct radius (7 mm diameter)
+CBD_RADIUS = 0.0035
+#: material name -> (base colour, mark colour, random mark fraction): MuJoCo's built-in flat texture with
+#: random marks gives a mottled surface (liver lobules, the gallbladder's wall, fat)
+_MATERIALS = {
+    "liver": ((0.46, 0.13, 0.1), (0.33, 0.07, 0.06), 0.35, 0.25),
+    "gallbladder": ((0.36, 0.5, 0.24), (0.27, 0.4, 0.18), 0.25, 0.5),
+    "fat": ((0.9, 0.76, 0.45), (0.8, 0.64, 0.36), 0.3, 0.15),
+    "duct": ((0.88, 0.82, 0.58), (0.8, 0.72, 0.48), 0.2, 0.4),
+    "artery": ((0.75, 0.14, 0.11), (0.6, 0.08, 0.07), 0.2, 0.5),
+}
+
+
+def _add_materials(spec: mujoco.MjSpec) -> None:
+    for name, (rgb, mark, fraction, specular) in _MATERIALS.items():
+        spec.add_texture(name=f"{name}_tex", type=mujoco.mjtTexture.mjTEXTURE_2D,
+                         builtin=mujoco.mjtBuiltin.mjBUILTIN_FLAT, rgb1=list(rgb), rgb2=list(rgb),
+                         mark=mujoco.mjtMark.mjMARK_RANDOM, random=fraction, markrgb=list(mark), width=128,
+                         height=128)
+        mat = spec.add_material(name=name, specular=specular, shininess=0.4, texuniform=True, texrepeat=[4, 4])
+        mat.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = f"{name}_tex"
+
+
+def _look(body: mujoco.MjsBody, **kw) -> None:
+    """A visual-only geom (no contact, no mass: its body's inertia is explicit or it is static)."""
+    body.add_geom(contype=0, conaffinity=0, group=1, mass=0.0, rgba=[1, 1, 1, 1], **kw)
+
+
+def _capsule(body: mujoco.MjsBody, name: str, a, b, radius: float, material: str) -> None:
+    _look(body, name=name, type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[radius, 0, 0],
+          fromto=[*map(float, a), *map(float, b)], material=material)
+
+
+def _about_x(rot: np.ndarray, angle: float) -> list[float]:
+    """The world quaternion of the task frame turned by ``angle`` about its x axis."""
+    c, s = np.cos(angle), np.sin(angle)
+    local = np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+    quat = np.zeros(4)
+    mujoco.mju_mat2Quat(quat, (rot @ local).reshape(-1))
+    return list(quat)
+
+
+def _add_common_bile_duct(looks: mujoco.MjsBody, base_top: np.ndarray, rot: np.ndarray) -> None:
+    """The common bile duct over the duct base (the base stands for the hepatoduodenal ligament), along
+    the task frame's y axis, with fat around it."""
+    a = base_top + rot @ np.array([0.004, -0.022, 0.002])
+    b = base_top + rot @ np.array([0.004, 0.03, 0.002])
+    _capsule(looks, "common_bile_duct", a, b, CBD_RADIUS, "duct")
+    _look(looks, name="hepatoduodenal_fat", type=mujoco.mjtGeom.mjGEOM_ELLIPSOID, size=[0.011, 0.024, 0.005],
+          pos=list(base_top + rot @ np.array([0.009, 0.003, -0.004])), quat=_about_x(rot, 0.0), material="fat")
+
+
+def _visual_anatomy(spec: mujoco.MjSpec) -> mujoco.MjsBody:
+    """The static body that carries the drawn organs; added last, so the physical bodies keep their ids."""
+    return spec.worldbody.add_body(name="anatomy_visual")
 
 
 def _rng_offsets(seed: int | None, jitter: float | None):
@@ -86,6 +154,7 @@ def _robot(left_tool: str, right_tool: str) -> tuple[mujoco.MjSpec, np.ndarray, 
             if geom.contype or geom.conaffinity:
                 geom.contype = MOVING_JAW_CONTYPE
                 geom.conaffinity = 1
+    _add_materials(spec)
     origin, rot = _task_frame(spec)
     return spec, origin, rot
 
@@ -112,7 +181,11 @@ def _add_gallbladder(spec: mujoco.MjSpec, centre: np.ndarray, axis: np.ndarray) 
     body.mass = 0.04
     body.inertia = [4e-6, 4e-6, 4e-6]
     _anatomy_geom(body, name="gallbladder", type=mujoco.mjtGeom.mjGEOM_ELLIPSOID, size=[0.016, 0.016, 0.028],
-                  quat=list(quat), rgba=list(_ANATOMY_RGBA))
+                  quat=list(quat), rgba=[1, 1, 1, 1], material="gallbladder")
+    # the drawn organ: same neck end, longer toward the fundus (pear-like with the colliding neck part)
+    semi = GALLBLADDER_VISUAL_SEMI_AXES
+    _look(body, name="gallbladder_visual", type=mujoco.mjtGeom.mjGEOM_ELLIPSOID, size=list(semi),
+          pos=list((0.028 - semi[2]) * axis), quat=list(quat), material="gallbladder")
     return "gallbladder", centre + 0.026 * axis
 
 
@@ -134,7 +207,7 @@ def _add_base(spec: mujoco.MjSpec, top: np.ndarray, floor_z: float) -> str:
         raise LapsimError("laptrainer scene: the duct base must stand above the platform")
     body = spec.worldbody.add_body(name="duct_base", pos=[top[0], top[1], floor_z + half_h])
     _anatomy_geom(body, name="duct_base", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.008, 0.008, half_h - 0.0005],
-                  rgba=list(_BASE_RGBA))
+                  rgba=[1, 1, 1, 1], material="fat")
     return "duct_base"
 
 
@@ -170,7 +243,8 @@ def build_tissue_division(seed: int | None = None, jitter: float | None = None, 
     base_top = world((0.027, -0.01, 0.024)) + offset()
     base = _add_base(spec, base_top, float(origin[2]))
     duct = tissue.add_duct(spec, "duct", neck, base_top + rot @ np.array([-0.008, 0.0, 0.0]),
-                           anchor_a=gallbladder, anchor_b=base, n_vertices=n_vertices, mass=_DUCT_MASS)
+                           anchor_a=gallbladder, anchor_b=base, n_vertices=n_vertices, mass=_DUCT_MASS,
+                           rgba=_DUCT_RGBA)
     _preload_springs(spec, duct, _DUCT_MASS)
     targets = duct.vertex_bodies + (gallbladder,)
     grasp = proxies.add_grasp(spec, "left", targets)
@@ -178,6 +252,11 @@ def build_tissue_division(seed: int | None = None, jitter: float | None = None, 
     hold_point = _duct_point(duct, spec, 0.2)
     cut_point = _duct_point(duct, spec, 0.55)
     hold_body = min(duct.vertex_bodies, key=lambda v: float(np.linalg.norm(np.asarray(spec.body(v).pos) - hold_point)))
+    looks = _visual_anatomy(spec)
+    # the edge of the liver's right lobe over the gallbladder bed (behind and above the fundus)
+    _look(looks, name="liver_edge", type=mujoco.mjtGeom.mjGEOM_ELLIPSOID, size=[0.075, 0.035, 0.012],
+          pos=list(gb_centre + rot @ np.array([-0.005, 0.035, 0.03])), quat=_about_x(rot, -0.3), material="liver")
+    _add_common_bile_duct(looks, base_top, rot)
     info = {
         "duct": duct, "gallbladder": gallbladder, "base": base,
         "grasp_targets": {"left": targets}, "proxies": {"grasp": "left", "cut": "right"}, "hold_body": hold_body,
@@ -213,9 +292,10 @@ def build_clip_deployment(seed: int | None = None, jitter: float | None = None, 
     liver_pos = corner + v_axis * (height + 0.006) + u_axis * (0.5 * width - 0.004) + rot @ np.array([0, 0.008, 0])
     liver = spec.worldbody.add_body(name="liver", pos=list(liver_pos))
     _anatomy_geom(liver, name="liver", type=mujoco.mjtGeom.mjGEOM_ELLIPSOID, size=[0.04, 0.02, 0.008],
-                  rgba=list(_LIVER_RGBA))
+                  rgba=[1, 1, 1, 1], material="liver")
     membrane = tissue.add_membrane(spec, "gallbladder_wall", corner, u_axis, v_axis, size=(width, height),
-                                   shape=membrane_shape, pinned=("v1", "u0"), anchor_body="liver")
+                                   shape=membrane_shape, pinned=("v1", "u0"), anchor_body="liver",
+                                   rgba=_MEMBRANE_RGBA)
     nu, _ = membrane.shape
     neck_body = membrane.vertex_bodies[nu - 1]  # row 0 (bottom), last column (right): a free vertex
     neck = corner + u_axis * width
@@ -223,7 +303,7 @@ def build_clip_deployment(seed: int | None = None, jitter: float | None = None, 
     base = _add_base(spec, base_top, float(origin[2]))
     duct = tissue.add_duct(spec, "duct", neck + rot @ np.array([0.002, 0.0, -0.002]),
                            base_top + rot @ np.array([-0.008, 0.0, 0.0]), anchor_a=neck_body,
-                           anchor_b=base, n_vertices=n_vertices, mass=_DUCT_MASS)
+                           anchor_b=base, n_vertices=n_vertices, mass=_DUCT_MASS, rgba=_DUCT_RGBA)
     # the clip zone: a blue band on the duct (vertex spheres and links whose arc position is inside it)
     arc = np.concatenate([[0.0], np.cumsum(duct.rest_lengths)]) / duct.length
     for k, vname in enumerate(duct.vertex_bodies):
@@ -234,8 +314,26 @@ def build_clip_deployment(seed: int | None = None, jitter: float | None = None, 
             spec.tendon(tname).rgba = list(_ZONE_RGBA)
     targets = membrane.free_vertex_bodies + duct.vertex_bodies
     grasp = proxies.add_grasp(spec, "left", targets)
-    clip = proxies.add_clip(spec, "right", duct, n_clips=n_clips)
+    clip = proxies.add_clip(spec, "right", duct, n_clips=n_clips, rgba=_CLIP_RGBA)
     hold_vertex = membrane.vertex_bodies[(membrane.shape[1] // 2) * nu + nu // 2]
+    looks = _visual_anatomy(spec)
+    # the gallbladder body behind its grasped wall: neck at the duct end, fundus up toward the liver bed
+    gb_axis = u_axis * 0.55 - v_axis
+    gb_axis /= np.linalg.norm(gb_axis)
+    semi = GALLBLADDER_VISUAL_SEMI_AXES
+    quat = np.zeros(4)
+    mujoco.mju_quatZ2Vec(quat, gb_axis)
+    gb_centre = neck - gb_axis * (semi[2] - 0.004) + rot @ np.array([0.0, semi[1] + 0.004, 0.0])
+    _look(looks, name="gallbladder_visual", type=mujoco.mjtGeom.mjGEOM_ELLIPSOID, size=list(semi),
+          pos=list(gb_centre), quat=list(quat), material="gallbladder")
+    # the edge of the liver's right lobe above
+    _look(looks, name="liver_edge", type=mujoco.mjtGeom.mjGEOM_ELLIPSOID, size=[0.075, 0.035, 0.012],
+          pos=list(liver_pos + rot @ np.array([0.0, 0.03, 0.006])), quat=_about_x(rot, -0.3), material="liver")
+    # the cystic artery: beside the duct, cranial to it (Calot's triangle), from the neck to the base
+    artery_a = neck + v_axis * 0.008 + rot @ np.array([0.0, 0.004, 0.0])
+    artery_b = base_top + rot @ np.array([-0.012, 0.006, 0.01])
+    _capsule(looks, "cystic_artery", artery_a, artery_b, CYSTIC_ARTERY_RADIUS, "artery")
+    _add_common_bile_duct(looks, base_top, rot)
     info = {
         "duct": duct, "membrane": membrane, "gallbladder": membrane.name, "liver": "liver", "base": base,
         "grasp_targets": {"left": targets}, "proxies": {"grasp": "left", "clip": "right"},
