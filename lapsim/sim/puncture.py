@@ -1,0 +1,373 @@
+"""Needle-tissue puncture and the thread's stitch stages at run time (the pieces built by
+:mod:`lapsim.sim.suture`), a proxy in the sense of :mod:`lapsim.sim.scenespec`.
+
+Puncture (per stitch, on its entry tile)
+    The needle collides with the foam tiles. It punctures the entry tile when the normal contact force
+    between the needle and that tile reaches ``puncture_force`` (0.7 N, within the 0.6-0.9 N measured
+    for taper needles, Maloney et al. 2025) while the needle's tip is over the tile and the tip's
+    direction of travel (the arc's tangent at the tip) is within ``angle_tolerance`` (60 deg) of the
+    inward normal. (A 11 mm needle through marks 14 mm apart enters at 50.5 deg from the normal: the
+    tolerance admits it with 10 deg to spare.) Elsewhere the pad is not punctured: it only dents.
+
+Inserted needle: a hinge about its own circle's axis
+    A rigid circular needle whose arc keeps passing through the puncture point and along its own track
+    can only turn about its circle's axis. Two ``connect`` equalities per stitch tile, declared inactive,
+    pin the needle's circle centre and a point ``axis_offset`` along its axis to the tile where they
+    are at the puncture: together a hinge. Motion along the arc is free (the needle turns about the
+    hinge); any other motion (sideways push, translation, twist of the needle's plane) is resisted by
+    the constraint, and the tile springs give (the pad deforms). When the tip enters the exit tile
+    through the incision's cut face, the exit tile's pair is switched on as well (the needle then
+    spans the incision, held by both halves). Since equalities cannot be added at run time, the pool
+    is 4 connects per stitch.
+
+Tear
+    The constraint force (``efc_force`` of the active connects) is measured every step: past
+    ``tear_force`` (3 N resultant) or a twist of the needle's plane past ``tear_torque`` (0.01 N m) the
+    tissue tears: event ``tear``, the stitch fails, the hinge is released.
+
+Exit, withdrawal, completion
+    The exit is where the tip comes up through the top face of the exit tile (event ``needle_exit``);
+    its position and the entry's are measured in the tile's frame (so against the marks in the rest
+    state). Pulled back along its arc until the entry point is ahead of the tip, the needle leaves the
+    tissue (event ``needle_withdrawn``, the stitch can be tried again). Driven on until its tail has
+    passed the exit, the needle is out: event ``stitch_done``, and the thread now runs through this
+    stitch's two holes (if the stitches are done in order: the thread's stage tendon through holes
+    ``0 .. 2i+1`` becomes the limited, drawn one).
+
+Thread
+    The holes are sites on the tiles moved to the measured entry/exit points. ``cut`` frees the thread's
+    end bead from the needle and ``release_anchor`` its start bead from the pad; pulled, a free end that
+    reaches the last hole of the path leaves it (the stage drops by one), so a thread cut free of the
+    needle slides out of the holes. ``tension`` is the tendon limit's force.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+
+from lapsim.errors import LapsimError
+from lapsim.sim.scenespec import Event
+from lapsim.sim.suture import FoamPadLayout, ThreadTendonLayout
+
+PUNCTURE_FORCE = 0.7  # N
+ANGLE_TOLERANCE = math.radians(60.0)
+TEAR_FORCE = 3.0  # N
+TEAR_TORQUE = 0.01  # N m
+AXIS_OFFSET = 0.005  # m
+_EQ = mujoco.mjtConstraint.mjCNSTR_EQUALITY
+_TLIM = mujoco.mjtConstraint.mjCNSTR_LIMIT_TENDON
+
+
+def _id(model, kind, name):
+    i = mujoco.mj_name2id(model, kind, name)
+    if i < 0:
+        raise LapsimError(f"suture proxy: the model has no {kind.name[6:].lower()} named {name!r}")
+    return int(i)
+
+
+@dataclass(frozen=True)
+class SutureSpec:
+    """Declared at build time by :func:`add_suture_proxy` (which adds the hinge pool); bound after compile."""
+
+    needle_body: str
+    tip_site: str
+    needle_radius: float
+    needle_arc: float
+    pad: FoamPadLayout
+    thread: ThreadTendonLayout
+    hinges: tuple[tuple[str, str], ...]  # per stitch tile (entry0, exit0, entry1, ...): (centre, axis) connects
+    puncture_force: float = PUNCTURE_FORCE
+    angle_tolerance: float = ANGLE_TOLERANCE
+    tear_force: float = TEAR_FORCE
+    tear_torque: float = TEAR_TORQUE
+    axis_offset: float = AXIS_OFFSET
+
+    def bind(self, model: mujoco.MjModel) -> "SutureProxy":
+        return SutureProxy(self, model)
+
+
+def add_suture_proxy(spec: mujoco.MjSpec, pad: FoamPadLayout, thread: ThreadTendonLayout, *, needle_body: str,
+                     tip_site: str, needle_radius: float, needle_arc: float, **limits) -> SutureSpec:
+    hinges = []
+    for i in range(len(pad.entry_tiles)):
+        for tile in (pad.entry_tiles[i], pad.exit_tiles[i]):
+            pair = []
+            for part in ("centre", "axis"):
+                name = f"{tile}/hinge_{part}"
+                spec.add_equality(type=mujoco.mjtEq.mjEQ_CONNECT, name=name, name1=tile, name2=needle_body,
+                                  objtype=mujoco.mjtObj.mjOBJ_BODY, active=False, solref=[0.005, 1.0])
+                pair.append(name)
+            hinges.append(tuple(pair))
+    return SutureSpec(needle_body=needle_body, tip_site=tip_site, needle_radius=float(needle_radius),
+                      needle_arc=float(needle_arc), pad=pad, thread=thread, hinges=tuple(hinges), **limits)
+
+
+@dataclass
+class StitchState:
+    """What one stitch measured; positions in the stitch tiles' frames (m) and errors against the marks."""
+
+    state: str = "open"  # open | inserted | done | torn
+    entry: np.ndarray | None = None  # in the entry tile's frame
+    exit: np.ndarray | None = None  # in the exit tile's frame
+    entry_error: float | None = None  # horizontal distance to the mark (m)
+    exit_error: float | None = None
+    peak_force: float = 0.0  # peak needle-tissue constraint force while inserted (N)
+    peak_tension: float = 0.0  # peak thread tension once threaded (N)
+    threaded: bool = False
+    events: list[str] = field(default_factory=list)
+
+
+class SutureProxy:
+    def __init__(self, spec: SutureSpec, model: mujoco.MjModel):
+        B, S, E, G, T = (mujoco.mjtObj.mjOBJ_BODY, mujoco.mjtObj.mjOBJ_SITE, mujoco.mjtObj.mjOBJ_EQUALITY,
+                         mujoco.mjtObj.mjOBJ_GEOM, mujoco.mjtObj.mjOBJ_TENDON)
+        self.spec = spec
+        pad = spec.pad
+        self.n = len(pad.entry_tiles)
+        self.needle = _id(model, B, spec.needle_body)
+        self.tip = _id(model, S, spec.tip_site)
+        self.needle_geoms = np.flatnonzero(model.geom_bodyid == self.needle)
+        self.entry_tiles = [_id(model, B, t) for t in pad.entry_tiles]
+        self.exit_tiles = [_id(model, B, t) for t in pad.exit_tiles]
+        self.tile_geom = {int(model.geom_bodyid[g]): g for g in (_id(model, G, n) for n in pad.tile_geoms)}
+        self.hinge = [tuple(_id(model, E, n) for n in pair) for pair in spec.hinges]
+        self.holes = [_id(model, S, h) for h in spec.thread.holes]
+        self.stages = [_id(model, T, t) for t in spec.thread.stages]
+        self.anchor_eq = _id(model, E, spec.thread.anchor_weld)
+        self.swage_eq = _id(model, E, spec.thread.swage_weld)
+        self.end_bead = _id(model, B, spec.thread.end_bead)
+        self.start_bead = _id(model, B, spec.thread.start_bead)
+        self.gap_qadr = [tuple(int(model.jnt_qposadr[_id(model, mujoco.mjtObj.mjOBJ_JOINT, j)]) for j in pair)
+                         for pair in pad.gap_joints]
+        self.half = np.array(pad.tile_half)
+        self._saved = {k: getattr(model, k).copy() for k in ("eq_data", "site_pos", "tendon_limited",
+                                                              "tendon_rgba", "geom_contype")}
+        self._marks = model.site_pos[self.holes].copy()  # the marks, in the tiles' frames
+
+    # ----------------------------------------------------------------- state
+    def reset(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
+        for k, v in self._saved.items():
+            getattr(model, k)[:] = v
+        self.stitches = [StitchState() for _ in range(self.n)]
+        self.current: int | None = None  # the stitch the needle is in
+        self.active_tiles: list[int] = []  # indices into self.hinge of the switched-on pairs
+        self.stage = 0
+        self._prev_tip_z: dict[int, float] = {}
+        self._collide = True
+        self._set_stage(model, 0)
+
+    def _set_stage(self, model, k: int) -> None:
+        model.tendon_limited[self.stages] = 0
+        model.tendon_rgba[self.stages, 3] = 0.0
+        model.tendon_limited[self.stages[k]] = 1
+        model.tendon_rgba[self.stages[k], 3] = 1.0
+        self.stage = k
+
+    def _set_needle_collision(self, model, on: bool) -> None:
+        model.geom_contype[self.needle_geoms] = self._saved["geom_contype"][self.needle_geoms] if on else 0
+        self._collide = on
+
+    # ----------------------------------------------------------------- geometry
+    def _local(self, data, body: int, p: np.ndarray) -> np.ndarray:
+        return data.xmat[body].reshape(3, 3).T @ (p - data.xpos[body])
+
+    def _needle_angle(self, data, p: np.ndarray) -> float:
+        """Angle of world point ``p`` about the needle's axis, in (arc/2 - pi, arc/2 + pi]: in [0, arc]
+        on the needle, > arc ahead of the tip, < 0 behind the tail."""
+        q = self._local(data, self.needle, p)
+        a = math.atan2(q[1], q[0])
+        mid = self.spec.needle_arc / 2
+        return (a - mid + math.pi) % (2 * math.pi) - math.pi + mid
+
+    def _inside(self, q: np.ndarray, tol: float = 0.0) -> bool:
+        return abs(q[0]) < self.half[0] + tol and abs(q[1]) < self.half[1] + tol and -2 * self.half[2] < q[2] < 0.0
+
+    def _arc_points(self, data, n: int = 9) -> np.ndarray:
+        r, arc = self.spec.needle_radius, self.spec.needle_arc
+        phi = np.linspace(0, arc, n)
+        loc = np.stack([r * np.cos(phi), r * np.sin(phi), np.zeros(n)], 1)
+        return data.xpos[self.needle] + loc @ data.xmat[self.needle].reshape(3, 3).T
+
+    # ----------------------------------------------------------------- hinge switching
+    def _hinge_on(self, model, data, k: int) -> None:
+        tile = self.entry_tiles[k // 2] if k % 2 == 0 else self.exit_tiles[k // 2]
+        c = data.xpos[self.needle].copy()
+        axis = data.xmat[self.needle].reshape(3, 3)[:, 2]
+        for eq, p, local in ((self.hinge[k][0], c, (0.0, 0.0, 0.0)),
+                             (self.hinge[k][1], c + self.spec.axis_offset * axis, (0.0, 0.0, self.spec.axis_offset))):
+            model.eq_data[eq, 0:3] = self._local(data, tile, p)
+            model.eq_data[eq, 3:6] = local
+            data.eq_active[eq] = 1
+        self.active_tiles.append(k)
+
+    def _release(self, data) -> None:
+        for k in self.active_tiles:
+            data.eq_active[list(self.hinge[k])] = 0
+        self.active_tiles = []
+        self.current = None
+
+    def _hinge_wrench(self, data) -> tuple[float, float]:
+        """Resultant force (N) and twist torque about the circle centre (N m) the active hinges apply."""
+        if not self.active_tiles:
+            return 0.0, 0.0
+        rows = data.efc_type == _EQ
+        ids = data.efc_id
+        f_tot, tau = np.zeros(3), np.zeros(3)
+        axis = data.xmat[self.needle].reshape(3, 3)[:, 2] * self.spec.axis_offset
+        for k in self.active_tiles:
+            fc = data.efc_force[rows & (ids == self.hinge[k][0])]
+            fa = data.efc_force[rows & (ids == self.hinge[k][1])]
+            if fc.size == 3 and fa.size == 3:
+                f_tot += fc + fa
+                tau += np.cross(axis, fa)
+        return float(np.linalg.norm(f_tot)), float(np.linalg.norm(tau))
+
+    def tension(self, data) -> float:
+        """The thread's tension (N): the active stage tendon's limit force (0 when slack)."""
+        sel = (data.efc_type == _TLIM) & (data.efc_id == self.stages[self.stage])
+        return float(np.abs(data.efc_force[sel]).sum())
+
+    def gap(self, data, i: int) -> float:
+        """The incision's width at stitch ``i`` (m): the rest gap less the edges' travel toward it."""
+        qa, qb = self.gap_qadr[i]
+        return float(self.spec.pad.gap - data.qpos[qa] + data.qpos[qb])
+
+    # ----------------------------------------------------------------- actions (tests, oracle)
+    def cut(self, data) -> None:
+        """Cut the thread free of the needle."""
+        data.eq_active[self.swage_eq] = 0
+
+    def release_anchor(self, data) -> None:
+        data.eq_active[self.anchor_eq] = 0
+
+    def thread_through(self, model, data, stitches: int) -> None:
+        """Put the thread through the first ``stitches`` stitches at their marks (a set-up, as if sewn)."""
+        for i in range(stitches):
+            st = self.stitches[i]
+            st.state, st.threaded = "done", True
+            st.entry, st.exit = self._marks[2 * i].copy(), self._marks[2 * i + 1].copy()
+            st.entry_error = st.exit_error = 0.0
+        model.site_pos[self.holes] = self._marks
+        self._set_stage(model, 2 * stitches)
+
+    def report(self, data) -> list[dict]:
+        out = []
+        for i, st in enumerate(self.stitches):
+            out.append({"stitch": i, "state": st.state, "threaded": st.threaded,
+                        "entry_error_mm": None if st.entry_error is None else 1000 * st.entry_error,
+                        "exit_error_mm": None if st.exit_error is None else 1000 * st.exit_error,
+                        "peak_force_N": st.peak_force, "peak_tension_N": st.peak_tension,
+                        "gap_mm": 1000 * self.gap(data, i), "gap_closure_mm": 1000 * (self.spec.pad.gap - self.gap(data, i))})
+        return out
+
+    # ----------------------------------------------------------------- per step
+    def update(self, model: mujoco.MjModel, data: mujoco.MjData) -> list[Event]:
+        ev: list[Event] = []
+        t = float(data.time)
+        tip = data.site_xpos[self.tip]
+        if self.current is None:
+            self._try_puncture(model, data, tip, ev, t)
+            if not self._collide and not any(self._inside(self._local(data, b, p), 0.0005)
+                                             for b in self.tile_geom for p in self._arc_points(data)):
+                self._set_needle_collision(model, True)
+        else:
+            self._inserted(model, data, tip, ev, t)
+        self._thread(model, data)
+        return ev
+
+    def _try_puncture(self, model, data, tip, ev, t) -> None:
+        for i, tile in enumerate(self.entry_tiles):
+            st = self.stitches[i]
+            if st.state not in ("open",) or not self._collide:
+                continue
+            q = self._local(data, tile, tip)
+            if not (abs(q[0]) < self.half[0] and abs(q[1]) < self.half[1] and q[2] < 0.002):
+                continue
+            force = 0.0
+            g = self.tile_geom[tile]
+            f6 = np.zeros(6)
+            for c in range(data.ncon):
+                con = data.contact[c]
+                if (con.geom1 == g and con.geom2 in self.needle_geoms) or (con.geom2 == g and con.geom1 in self.needle_geoms):
+                    mujoco.mj_contactForce(model, data, c, f6)
+                    force += abs(f6[0])
+            if force < self.spec.puncture_force:
+                continue
+            r, arc = self.spec.needle_radius, self.spec.needle_arc
+            R = data.xmat[self.needle].reshape(3, 3)
+            travel = R @ np.array([-math.sin(arc), math.cos(arc), 0.0])
+            inward = -data.xmat[tile].reshape(3, 3)[:, 2]
+            if math.acos(float(np.clip(travel @ inward, -1, 1))) > self.spec.angle_tolerance:
+                continue
+            entry = np.array([q[0], q[1], 0.0])
+            model.site_pos[self.holes[2 * i]] = entry
+            st.entry, st.state = entry, "inserted"
+            st.entry_error = float(np.linalg.norm((entry - self._marks[2 * i])[:2]))
+            self.current = i
+            self._set_needle_collision(model, False)
+            self._hinge_on(model, data, 2 * i)
+            self._prev_tip_z = {}
+            ev.append(Event(t, "puncture", "", str(i)))
+            return
+
+    def _inserted(self, model, data, tip, ev, t) -> None:
+        i = self.current
+        st = self.stitches[i]
+        f, tau = self._hinge_wrench(data)
+        st.peak_force = max(st.peak_force, f)
+        if f > self.spec.tear_force or tau > self.spec.tear_torque:
+            st.state = "torn"
+            st.events.append(f"tear: {f:.2f} N, {tau:.4f} N m")
+            self._release(data)
+            ev.append(Event(t, "tear", "", f"{i}:{f:.2f}N:{tau:.4f}Nm"))
+            return
+        xt = self.exit_tiles[i]
+        qx = self._local(data, xt, tip)
+        if 2 * i + 1 not in self.active_tiles and st.exit is None and self._inside(qx):
+            self._hinge_on(model, data, 2 * i + 1)  # the tip is in the exit half: both halves hold it
+        if st.exit is None:
+            prev = self._prev_tip_z.get(xt)
+            if prev is not None and prev < 0.0 <= qx[2] and abs(qx[0]) < self.half[0] and abs(qx[1]) < self.half[1]:
+                ex = np.array([qx[0], qx[1], 0.0])
+                model.site_pos[self.holes[2 * i + 1]] = ex
+                st.exit = ex
+                st.exit_error = float(np.linalg.norm((ex - self._marks[2 * i + 1])[:2]))
+                ev.append(Event(t, "needle_exit", "", str(i)))
+            self._prev_tip_z[xt] = float(qx[2]) if self._inside(qx, 0.0005) or qx[2] < 0 else 1.0
+        entry_w = data.xpos[self.entry_tiles[i]] + data.xmat[self.entry_tiles[i]].reshape(3, 3) @ st.entry
+        phi_e = self._needle_angle(data, entry_w)
+        if phi_e > self.spec.needle_arc and st.exit is None:
+            st.state, st.entry, st.entry_error = "open", None, None
+            self._release(data)
+            ev.append(Event(t, "needle_withdrawn", "", str(i)))
+            return
+        if st.exit is not None:
+            exit_w = data.xpos[xt] + data.xmat[xt].reshape(3, 3) @ st.exit
+            if self._needle_angle(data, exit_w) < 0.0:  # the tail has passed the exit: the needle is out
+                st.state = "done"
+                self._release(data)
+                if self.stage == 2 * i:
+                    st.threaded = True
+                    self._set_stage(model, 2 * i + 2)
+                ev.append(Event(t, "stitch_done", "", str(i)))
+
+    def _thread(self, model, data) -> None:
+        if self.stage and self.stage % 2 == 0:
+            i = self.stage // 2 - 1
+            self.stitches[i].peak_tension = max(self.stitches[i].peak_tension, self.tension(data))
+        if data.eq_active[self.swage_eq] or self.stage == 0:
+            return
+        # a free end leaves the last hole of its path once it has gone past it toward the previous point
+        last = self.holes[self.stage - 1]
+        prev = data.site_xpos[self.holes[self.stage - 2]] if self.stage >= 2 else data.xpos[self.start_bead]
+        h = data.site_xpos[last]
+        bead = data.xpos[self.end_bead]
+        if (bead - h) @ (prev - h) > 0.0 and np.linalg.norm(bead - h) < 0.01:
+            k = self.stage - 1
+            self._set_stage(model, k)
+            if k % 2 == 1:
+                self.stitches[k // 2].threaded = False

@@ -1,0 +1,133 @@
+"""Physical tests of the suture building blocks (lapsim.sim.suture, lapsim.sim.puncture): they push,
+turn and pull the bodies and ask the physics (constraint forces, joint positions, events)."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+
+from lapsim import geometry
+from lapsim.sim import props, puncture, suture
+
+MASS = 0.01  # needle mass of the physical scene (contacts on a 1 g body are too soft to reach 0.7 N)
+
+
+def _bench(stitch: int = 0):
+    spec = mujoco.MjSpec()
+    spec.option.timestep = 0.002
+    spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    f = props.TaskFrame()
+    pad = suture.add_foam_pad(spec, f)
+    pos, q = suture.stitch_needle_pose(pad, stitch)
+    nd = props.add_needle(spec, f, pos=pos, quat=q, mass=MASS)
+    th = suture.add_thread_tendon(spec, f, pad, tail_body=nd.tail_body, tail_pos=nd.initial_point(0.0))
+    spec.worldbody.add_body(name="driver", mocap=True, pos=pos, quat=q)
+    spec.add_equality(type=mujoco.mjtEq.mjEQ_WELD, name="drive", name1="driver", name2=nd.body,
+                      objtype=mujoco.mjtObj.mjOBJ_BODY, solref=[0.004, 1.0])
+    ps = puncture.add_suture_proxy(spec, pad, th, needle_body=nd.body, tip_site=nd.tip_site,
+                                   needle_radius=nd.radius, needle_arc=nd.arc)
+    m = spec.compile()
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    p = ps.bind(m)
+    p.reset(m, d)
+    return m, d, p, pos, q, pad
+
+
+class Bench:
+    def __init__(self, stitch=0):
+        self.m, self.d, self.p, self.pos, self.q, self.pad = _bench(stitch)
+        self.drive = mujoco.mj_name2id(self.m, mujoco.mjtObj.mjOBJ_EQUALITY, "drive")
+        self.events = []
+        self.warn0 = self.warnings()
+
+    def warnings(self):
+        return sum(self.d.warning[i].number for i in range(len(self.d.warning)))
+
+    def step(self):
+        mujoco.mj_step(self.m, self.d)
+        assert np.isfinite(self.d.qpos).all() and self.warnings() == self.warn0
+        self.events += [e.kind for e in self.p.update(self.m, self.d)]
+
+    def press_until_puncture(self, rate=1.0, max_steps=300):
+        """Turn the driver about the needle's circle axis: the tip presses on the entry tile."""
+        for _ in range(max_steps):
+            self.d.mocap_quat[0] = geometry.mj_mulquat(self.q, geometry.z_rotation_quat(rate * self.d.time))
+            self.step()
+            if "puncture" in self.events:
+                return True
+        return False
+
+    def turn(self, omega, steps):
+        """Drive the needle about its own axis with a torque servo (the driver weld off), gravity compensated."""
+        m, d, p = self.m, self.d, self.p
+        d.eq_active[self.drive] = 0
+        n = p.needle
+        q0 = d.xquat[n].copy()
+        inertia_axis = MASS * 0.011 ** 2
+        for k in range(steps):
+            R = d.xmat[n].reshape(3, 3)
+            qd = geometry.mj_mulquat(geometry.mj_negquat(q0), d.xquat[n])
+            theta = 2 * np.arctan2(qd[3], qd[0])
+            w = float(R[:, 2] @ d.cvel[n][:3])
+            tau = 0.3 * inertia_axis / 0.002 ** 2 * (omega * (k + 1) * 0.002 - theta) + 0.3 * inertia_axis / 0.002 * (omega - w)
+            d.xfrc_applied[n, :3] = -MASS * m.opt.gravity
+            d.xfrc_applied[n, 3:] = tau * R[:, 2]
+            self.step()
+
+
+def test_needle_pulled_back_along_its_arc_leaves_the_tissue():
+    b = Bench()
+    assert b.press_until_puncture()
+    b.turn(omega=1.5, steps=60)
+    assert b.p.current == 0
+    b.turn(omega=-2.0, steps=500)
+    assert "needle_withdrawn" in b.events and b.p.current is None
+    assert b.p.stitches[0].state == "open"
+
+
+def test_pad_dents_under_a_pressed_needle_and_springs_back():
+    b = Bench()
+    j = mujoco.mj_name2id(b.m, mujoco.mjtObj.mjOBJ_JOINT, f"{b.pad.entry_tiles[0]}/dent")
+    adr = b.m.jnt_qposadr[j]
+    for _ in range(10):
+        b.d.mocap_quat[0] = geometry.mj_mulquat(b.q, geometry.z_rotation_quat(1.0 * b.d.time))
+        b.step()
+    dent = b.d.qpos[adr]
+    assert dent < -2e-4
+    b.d.eq_active[b.drive] = 0
+    b.d.mocap_pos[0] += [0, 0, 0.05]
+    b.d.qpos[b.m.jnt_qposadr[b.m.body_jntadr[b.p.needle]]:][:3] += [0, 0, 0.03]  # lift the needle away
+    for _ in range(300):
+        b.d.xfrc_applied[b.p.needle, :3] = -MASS * b.m.opt.gravity
+        b.step()
+    assert abs(b.d.qpos[adr]) < 2e-5
+
+
+def _pull_end(b, force_dir, magnitude, steps):
+    bead = b.p.end_bead
+    gaps, tens = [], []
+    for k in range(steps):
+        b.d.xfrc_applied[bead, :3] = force_dir * magnitude * min(1.0, (k + 1) / (0.6 * steps))
+        b.step()
+        gaps.append(b.p.gap(b.d, 0))
+        tens.append(b.p.tension(b.d))
+    return np.array(gaps), np.array(tens)
+
+
+def test_thread_cut_free_slides_out_of_the_holes():
+    b = Bench()
+    b.p.thread_through(b.m, b.d, 3)
+    assert b.p.stage == 6
+    b.p.cut(b.d)
+    b.p.release_anchor(b.d)
+    start = b.p.start_bead
+    for k in range(4000):
+        b.d.xfrc_applied[start, :3] = np.array([-0.3, 0.0, 0.3])
+        b.d.xfrc_applied[b.p.end_bead, :3] = -0.001 * b.m.opt.gravity
+        b.step()
+        if b.p.stage == 0:
+            break
+    assert b.p.stage == 0, b.p.stage
+    assert not any(s.threaded for s in b.p.stitches)
