@@ -131,3 +131,75 @@ def test_thread_cut_free_slides_out_of_the_holes():
             break
     assert b.p.stage == 0, b.p.stage
     assert not any(s.threaded for s in b.p.stitches)
+
+
+# The checks of issue 9 that the building blocks do not pass yet (strict: one that starts passing fails
+# here, so that its marker is removed).
+
+
+@pytest.mark.xfail(strict=True, reason="issue 9, open: the inserted needle stalls under a ~2 mN m restoring torque about its hinge axis")
+def test_needle_turned_along_its_arc_enters_and_exits_near_the_marks():
+    b = Bench()
+    assert b.press_until_puncture()
+    b.turn(omega=2.0, steps=1200)
+    st = b.p.stitches[0]
+    assert b.events[:3] == ["puncture", "needle_exit", "stitch_done"], b.events
+    assert "tear" not in b.events
+    assert st.entry_error < 0.003 and st.exit_error < 0.003, (st.entry_error, st.exit_error)
+    assert st.peak_force < puncture.TEAR_FORCE
+    assert b.p.stage == 2 and st.threaded
+
+
+@pytest.mark.xfail(strict=True, reason="issue 9, open: two soft constraints in conflict load the hinge with only ~0.12 N, so no tear")
+def test_needle_pushed_sideways_is_resisted_then_tears():
+    b = Bench()
+    assert b.press_until_puncture()
+    forces = []
+    u = b.pad.incision_dir
+    start = b.d.mocap_pos[0].copy()
+    for k in range(400):
+        b.d.mocap_pos[0] = start + u * 0.02 * (k + 1) * 0.002  # 20 mm/s sideways, out of the needle's plane
+        b.step()
+        forces.append(b.p._hinge_wrench(b.d)[0])
+        if "tear" in b.events:
+            break
+    assert "tear" in b.events
+    assert max(forces[:20]) > 0.3  # resisted from the start
+    assert max(forces) > puncture.TEAR_FORCE * 0.9
+    assert b.p.stitches[0].state == "torn" and not b.p.active_tiles
+
+
+@pytest.mark.xfail(strict=True, reason="issue 9, open: the gap rebounds ~0.14 mm when the thread goes taut")
+def test_pulled_thread_narrows_the_gap_monotonically_until_it_stops():
+    b = Bench()
+    b.p.thread_through(b.m, b.d, 1)
+    b.p.cut(b.d)
+    b.d.eq_active[b.drive] = 0
+    # move the needle out of the way, hold it there
+    b.d.mocap_pos[0] += [0, 0.06, 0.03]
+    b.d.eq_active[b.drive] = 1
+    mujoco.mj_forward(b.m, b.d)
+    gaps, tens = _pull_end(b, np.array([0.0, 0.3, 1.0]) / np.linalg.norm([0, 0.3, 1]), 3.0, 1500)
+    taut = np.flatnonzero(tens > 1e-3)
+    assert taut.size, "the thread never became taut"
+    g = gaps[taut[0]:]
+    assert np.all(np.diff(g) < 2e-6), np.diff(g).max()  # monotone (to solver noise)
+    assert gaps[0] - g[-1] > 0.002  # the 3 mm gap closes by more than 2 mm
+    assert abs(g[-1] - g[-50]) < 2e-5  # and stops
+    length = b.d.ten_length[b.p.stages[b.p.stage]]
+    assert length < 1.03 * b.p.spec.thread.length
+
+
+@pytest.mark.xfail(strict=True, reason="issue 9, open: random forces on the inserted needle raise a MuJoCo warning")
+def test_ten_seconds_of_random_commands_with_the_needle_inserted_stay_stable():
+    b = Bench()
+    assert b.press_until_puncture()
+    rng = np.random.default_rng(3)
+    n = b.p.needle
+    b.d.eq_active[b.drive] = 0
+    for k in range(5000):
+        if k % 25 == 0:
+            wrench = rng.normal(0, [0.3, 0.3, 0.3, 0.002, 0.002, 0.002])
+        b.d.xfrc_applied[n] = wrench
+        b.step()
+    assert np.isfinite(b.d.qvel).all()
