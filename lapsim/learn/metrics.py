@@ -21,7 +21,9 @@ from lapsim.errors import LapsimError
 from lapsim.learn import dtw as _dtw
 from lapsim.learn.sequences import check_demonstrations
 
-__all__ = ["rms_error", "per_dimension_rms", "dimension_kinds", "rms_report", "align_to_model", "leave_one_out"]
+__all__ = ["rms_error", "per_dimension_rms", "dimension_kinds", "rms_report", "align_to_model", "leave_one_out",
+           "dtw_rmse", "mean_dtw_rmse", "linear_time_mean", "relative_score", "best_single_demo_score",
+           "generalization_scores"]
 
 _ROT_SUFFIX = ("pitch", "yaw", "roll", "handle", "jaw")
 _LIN_SUFFIX = ("insertion", "translation", "tip_x", "tip_y", "tip_z")
@@ -170,3 +172,84 @@ def leave_one_out(demos, labels=None, rate: float | None = None, times=None, *, 
 
     return {"per_demo": reports, "rotational_deg": avg("rotational_deg"), "translation_mm": avg("translation_mm"),
             "all": avg("all"), "K": Ks}
+
+
+# ------------------------------------------------------------------------------- generalization scores
+# DTW-RMSE of a trajectory x (n, D) against a demonstration y (m, D): the optimal DTW path P (squared-Euclidean
+# local cost, lapsim.learn.dtw) and sqrt( sum_{(i, j) in P} ||x_i - y_j||^2 / (|P| D) ): the RMS, per dimension,
+# of the matched differences, in the units of the data. The score of a generalized trajectory is the mean of
+# its DTW-RMSE against every demonstration; the relative score divides it by the same mean for the plain mean
+# of the linearly time-normalised demonstrations (< 1: better than that naive mean).
+
+
+def _series(x, what: str) -> np.ndarray:
+    a = np.asarray(x, dtype=np.float64)
+    if a.ndim == 1:
+        a = a[:, None]
+    if a.ndim != 2 or a.shape[0] == 0:
+        raise LapsimError(f"{what}: expected a (T, D) array, got shape {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise LapsimError(f"{what}: contains NaN or infinite values")
+    return a
+
+
+def dtw_rmse(x, y, window: int | None = None) -> float:
+    """RMS (per dimension) of the differences matched by the optimal DTW path between ``x`` and ``y``."""
+    a, b = _series(x, "dtw_rmse x"), _series(y, "dtw_rmse y")
+    path = _dtw.warping_path(a, b, window=window)
+    cost = _dtw.path_cost(path, a, b)
+    return float(math.sqrt(cost / (path.shape[0] * a.shape[1])))
+
+
+def mean_dtw_rmse(trajectory, demos, window: int | None = None) -> float:
+    """Mean DTW-RMSE of ``trajectory`` against every demonstration of ``demos``."""
+    if len(demos) == 0:
+        raise LapsimError("mean_dtw_rmse: no demonstrations")
+    return float(np.mean([dtw_rmse(trajectory, d, window) for d in demos]))
+
+
+def linear_time_mean(demos, n_samples: int | None = None) -> np.ndarray:
+    """The naive mean: every demonstration linearly resampled onto normalised time [0, 1] with ``n_samples``
+    samples (default: the mean length, rounded) and averaged sample by sample."""
+    X = [_series(d, f"demonstration {k}") for k, d in enumerate(demos)]
+    if len(X) == 0:
+        raise LapsimError("linear_time_mean: no demonstrations")
+    if len({x.shape[1] for x in X}) != 1:
+        raise LapsimError("linear_time_mean: the demonstrations have different dimensions")
+    n = int(round(np.mean([x.shape[0] for x in X]))) if n_samples is None else int(n_samples)
+    u = np.linspace(0.0, 1.0, n)
+    out = np.zeros((n, X[0].shape[1]))
+    for x in X:
+        s = np.linspace(0.0, 1.0, x.shape[0])
+        out += np.stack([np.interp(u, s, x[:, d]) for d in range(x.shape[1])], axis=1)
+    return out / len(X)
+
+
+def relative_score(trajectory, demos, window: int | None = None) -> float:
+    """mean_dtw_rmse(trajectory) / mean_dtw_rmse(linear_time_mean(demos)) (< 1: better than the naive mean)."""
+    return mean_dtw_rmse(trajectory, demos, window) / mean_dtw_rmse(linear_time_mean(demos), demos, window)
+
+
+def best_single_demo_score(demos, window: int | None = None) -> tuple[float, int]:
+    """The lowest mean DTW-RMSE of one demonstration against all the others, and its index."""
+    if len(demos) < 2:
+        raise LapsimError("best_single_demo_score: needs at least 2 demonstrations")
+    scores = [mean_dtw_rmse(d, [e for j, e in enumerate(demos) if j != k], window) for k, d in enumerate(demos)]
+    k = int(np.argmin(scores))
+    return float(scores[k]), k
+
+
+def generalization_scores(trajectory, demos, template=None, window: int | None = None) -> dict[str, Any]:
+    """Every score of one generalized trajectory: its mean DTW-RMSE, the naive mean's, their ratio
+    (``relative``), the best single demonstration's (against the others), and with a known ``template`` the
+    DTW-RMSE of the trajectory and of the naive mean to it."""
+    naive = linear_time_mean(demos)
+    own = mean_dtw_rmse(trajectory, demos, window)
+    base = mean_dtw_rmse(naive, demos, window)
+    best, k = best_single_demo_score(demos, window)
+    out: dict[str, Any] = {"dtw_rmse": own, "naive_dtw_rmse": base, "relative": own / base,
+                           "best_demo_dtw_rmse": best, "best_demo": k}
+    if template is not None:
+        out["template_dtw_rmse"] = dtw_rmse(trajectory, template, window)
+        out["naive_template_dtw_rmse"] = dtw_rmse(naive, template, window)
+    return out
