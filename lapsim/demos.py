@@ -22,7 +22,7 @@ import numpy as np
 
 from lapsim import __version__
 from lapsim.errors import LapsimError
-from lapsim.io import atomic_write_bytes, atomic_write_json, json_ready, load_json, load_npz, npz_bytes
+from lapsim.io import atomic_write_bytes, atomic_write_json, json_ready, load_json, load_npz, npz_bytes, parse_json
 
 __all__ = [
     "FILE_FIELDS", "JOINT_UNITS", "MANIFEST_NAME", "SCHEMA_VERSION", "DemoSet", "Demonstration", "Event",
@@ -43,6 +43,9 @@ def shipped_sets_dir() -> Path:
 
 
 JOINT_UNITS = ("rad", "m")
+MAX_RATE = 1e5  # Hz: no kinematic log or simulation samples faster
+MIN_RATE = 1e-3  # Hz
+MAX_NAME_BYTES = 200  # a listed file name (file systems allow 255)
 QUAT_TOLERANCE = 1e-4  # |‖q‖ - 1| allowed in a file (float32 storage rounds at ~1e-7)
 
 # name -> (trailing shape in symbols, kind); T samples, A arms, J joints, E events
@@ -353,12 +356,7 @@ def _validate_arrays(arrays: Mapping[str, np.ndarray], where: str, *, joint_name
                 raise LapsimError(f"{where}: field 'event_time' must hold finite float times")
         elif a.size and a.dtype.kind != "U":
             raise LapsimError(f"{where}: field {key!r} must hold unicode strings")
-    try:
-        meta = json.loads(str(arrays["meta"]))
-    except json.JSONDecodeError as exc:
-        raise LapsimError(f"{where}: field 'meta' is not valid JSON ({exc.msg})") from None
-    if not isinstance(meta, dict):
-        raise LapsimError(f"{where}: field 'meta' must be a JSON object")
+    parse_json(str(arrays["meta"]), where, expect=dict, field="meta")
 
 
 def _arrays_to_demo(arrays: Mapping[str, np.ndarray]) -> Demonstration:
@@ -374,7 +372,7 @@ def _arrays_to_demo(arrays: Mapping[str, np.ndarray]) -> Demonstration:
               zip(arrays["event_time"].tolist(), arrays["event_kind"].tolist(),
                   arrays["event_arm"].tolist(), arrays["event_detail"].tolist())]
     return Demonstration(**kwargs, events=events, success=bool(arrays["success"]),
-                         meta=json.loads(str(arrays["meta"])), name=str(arrays["name"]),
+                         meta=parse_json(str(arrays["meta"]), "demonstration", expect=dict, field="meta"), name=str(arrays["name"]),
                          joint_names=tuple(str(n) for n in arrays["joint_names"].tolist()),
                          arms=tuple(str(a) for a in arrays["arms"].tolist()))
 
@@ -460,6 +458,8 @@ def _validate_manifest(m: Any, where: str) -> None:
     rate = m["rate"]
     if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not math.isfinite(rate) or rate <= 0:
         raise LapsimError(f"{where}: field 'rate' must be a positive number of Hz, got {rate!r}")
+    if not MIN_RATE <= rate <= MAX_RATE:
+        raise LapsimError(f"{where}: field 'rate' is {rate!r} Hz, outside {MIN_RATE:g}..{MAX_RATE:g} Hz")
     for key in ("arms", "joint_names", "joint_units", "subtasks"):
         if not _is_str_list(m[key]):
             raise LapsimError(f"{where}: field {key!r} must be a list of strings")
@@ -511,12 +511,20 @@ def _validate_manifest(m: Any, where: str) -> None:
 def _safe_member(directory: Path, name: str, where: str, i: int) -> Path:
     """The path of a listed file, refused if it is absolute, climbs with '..', or resolves outside."""
     field_name = f"files[{i}].name"
+    if "\x00" in name or any(ord(c) < 32 for c in name):
+        raise LapsimError(f"{where}: field '{field_name}' {name!r} holds a NUL or control character")
+    if len(name.encode("utf-8", "surrogatepass")) > MAX_NAME_BYTES:
+        raise LapsimError(f"{where}: field '{field_name}' is a name of {len(name)} characters; "
+                          f"at most {MAX_NAME_BYTES} bytes")
     if "\\" in name or name.startswith("/") or Path(name).is_absolute() or (len(name) > 1 and name[1] == ":"):
         raise LapsimError(f"{where}: field '{field_name}' {name!r} is an absolute path; "
                           f"a set may only list files inside its own folder")
     if ".." in Path(name).parts:
         raise LapsimError(f"{where}: field '{field_name}' {name!r} climbs out with '..'; "
                           f"a set may only list files inside its own folder")
+    if name in (".", "..") or "/" in name:
+        raise LapsimError(f"{where}: field '{field_name}' {name!r} names a folder or a file in a sub-folder; "
+                          f"a set lists plain file names inside its own folder")
     path = directory / name
     root = directory.resolve()
     try:
@@ -537,7 +545,7 @@ def read_manifest(directory: str | os.PathLike) -> dict[str, Any]:
     where = str(directory / MANIFEST_NAME)
     if not (directory / MANIFEST_NAME).is_file():
         raise LapsimError(f"{where}: no such file; {directory} is not a demonstration set")
-    m = load_json(directory / MANIFEST_NAME)
+    m = load_json(directory / MANIFEST_NAME, expect=dict)
     _validate_manifest(m, where)
     for i, f in enumerate(m["files"]):
         _safe_member(directory, f["name"], where, i)

@@ -342,8 +342,8 @@ def learn(demos, method: str, out, *, primitives: str | None = None, pca: bool =
                           "tool-tip poses/velocities)")
     if trajectory_csv is not None and method == "recognizer":
         raise LapsimError("--trajectory-csv: a recognizer has no generalized trajectory to export")
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
-        raise LapsimError(f"--seed must be an integer, got {seed!r}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2**32:
+        raise LapsimError(f"--seed must be an integer in [0, 2**32), got {seed!r}")
 
     out = Path(out)
     report_path = Path(report) if report is not None else out.with_name(

@@ -9,6 +9,7 @@ import os
 from pathlib import Path
 
 from lapsim.errors import LapsimError
+from lapsim.commands.limits import MAX_WORKERS, bounded_workers
 from lapsim.io import check_output_path
 from lapsim.replay import (
     ReplayResult, format_table, load_models, make_plan, replay, replay_many, resolve_task, write_report,
@@ -64,12 +65,15 @@ def run_replay(args: argparse.Namespace) -> int:
     from lapsim.demos import load_set
     from lapsim.review.recording import check_output
 
-    if args.n < 0:
-        raise LapsimError(f"--n must be >= 0, got {args.n}")
-    if args.workers < 1:
-        raise LapsimError(f"--workers must be >= 1, got {args.workers}")
-    if args.seed < 0:
-        raise LapsimError(f"--seed must be >= 0, got {args.seed}")
+    from lapsim.replay.runner import MAX_REPLAYS
+
+    if not 0 <= args.n <= MAX_REPLAYS:
+        raise LapsimError(f"--n must be in [0, {MAX_REPLAYS}], got {args.n}")
+    if not 1 <= args.workers <= MAX_WORKERS:
+        raise LapsimError(f"--workers must be in [1, {MAX_WORKERS}], got {args.workers}")
+    if not 0 <= args.seed < 2**63:
+        raise LapsimError(f"--seed must be in [0, 2**63), got {args.seed}")
+    args.workers = bounded_workers(args.workers, max(args.n, 1), "replay")
     if args.out is not None:  # bad output paths fail before any work
         check_output_path(Path(args.out), "JSON report")
     if args.rrd is not None:

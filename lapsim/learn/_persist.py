@@ -13,7 +13,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from lapsim.errors import LapsimError
-from lapsim.io import atomic_save_npz, load_npz
+from lapsim.io import atomic_save_npz, load_npz, parse_json
 
 MODEL_SCHEMA_VERSION = 1
 _HEADER = "__header__"
@@ -34,16 +34,148 @@ def load_model(path: str | Path, kind: str | None = None) -> tuple[dict[str, np.
     arrays = load_npz(path)
     if _HEADER not in arrays:
         raise LapsimError(f"{path}: not a lapsim model file (field {_HEADER!r} missing)")
-    try:
-        header = json.loads(str(arrays.pop(_HEADER)))
-    except json.JSONDecodeError as exc:
-        raise LapsimError(f"{path}: field {_HEADER!r} is not valid JSON ({exc.msg})") from None
+    raw = arrays.pop(_HEADER)
+    if raw.shape != () or raw.dtype.kind != "U":
+        raise LapsimError(f"{path}: field {_HEADER!r} must be a unicode scalar holding a JSON object")
+    header = parse_json(str(raw), str(path), expect=dict, field=_HEADER)
     version = header.get("schema_version")
-    if version != MODEL_SCHEMA_VERSION:
+    if version != MODEL_SCHEMA_VERSION or isinstance(version, bool):
         raise LapsimError(
             f"{path}: field 'schema_version' is {version!r}; this lapsim reads model schema {MODEL_SCHEMA_VERSION}"
         )
     file_kind = header.get("kind")
+    if not isinstance(file_kind, str):
+        raise LapsimError(f"{path}: field 'kind' must be a string, got {file_kind!r}")
     if kind is not None and file_kind != kind:
         raise LapsimError(f"{path}: field 'kind' is {file_kind!r}, expected a {kind!r} model")
-    return arrays, dict(header.get("meta", {})), str(file_kind)
+    meta = header.get("meta", {})
+    if not isinstance(meta, dict):
+        raise LapsimError(f"{path}: field 'meta' of {_HEADER!r} must be a JSON object, not {type(meta).__name__}")
+    for name, arr in arrays.items():
+        if arr.dtype.kind not in "biuf":
+            raise LapsimError(f"{path}: field {name!r} has dtype {arr.dtype}; a model stores numbers only")
+    return arrays, dict(meta), file_kind
+
+
+# --------------------------------------------------------------------------------------------------
+# the one validation of a loaded model's content, run by every reader (lapsim.learn.load and each class's load)
+
+def _arr(model, attr: str) -> np.ndarray | None:
+    v = getattr(model, attr, None)
+    return None if v is None else np.asarray(v)
+
+
+def _probabilities(name: str, p: np.ndarray, axis: int = -1) -> None:
+    if np.any(p < 0) or np.any(p > 1 + 1e-9) or not np.allclose(p.sum(axis=axis), 1.0, atol=1e-6):
+        raise LapsimError(f"field {name!r} is not a probability vector (entries in [0, 1] summing to 1)")
+
+
+def _positive_definite(name: str, cov: np.ndarray) -> None:
+    if cov.ndim < 2 or cov.shape[-1] != cov.shape[-2]:
+        raise LapsimError(f"field {name!r} has shape {cov.shape}; expected square covariance matrices")
+    if not np.allclose(cov, np.swapaxes(cov, -1, -2), rtol=1e-6, atol=1e-12 * max(1.0, float(np.abs(cov).max(initial=0)))):
+        raise LapsimError(f"field {name!r} holds a covariance that is not symmetric")
+    try:
+        np.linalg.cholesky(cov.reshape(-1, cov.shape[-1], cov.shape[-1]))
+    except np.linalg.LinAlgError:
+        raise LapsimError(f"field {name!r} holds a covariance that is not positive definite") from None
+
+
+def _increasing(name: str, t: np.ndarray) -> None:
+    if t.ndim != 1:
+        raise LapsimError(f"field {name!r} has shape {t.shape}; expected (T,)")
+    if t.size > 1 and np.any(np.diff(t) <= 0):
+        i = int(np.argmax(np.diff(t) <= 0))
+        raise LapsimError(f"field {name!r} is not strictly increasing at sample {i + 1}")
+
+
+def _positive_number(name: str, v, none: bool = False) -> None:
+    if v is None and none:
+        return
+    if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) \
+            or not np.isfinite(v) or v <= 0:
+        raise LapsimError(f"field {name!r} must be a positive finite number, got {v!r}")
+
+
+def _names(name: str, v, n: int | None = None) -> None:
+    if v is None:
+        return
+    if not isinstance(v, (list, tuple)) or not all(isinstance(x, str) for x in v):
+        raise LapsimError(f"field {name!r} must be a list of names")
+    if n is not None and len(v) != n:
+        raise LapsimError(f"field {name!r} lists {len(v)} names for {n} dimensions")
+
+
+def check_model_content(model, path) -> None:
+    """Refuse a model whose stored content no reader can use: NaN or infinite numbers, inconsistent shapes,
+    priors that are not a probability vector, covariances that are not positive definite, time that does
+    not strictly increase, names of the wrong type. One LapsimError naming the file and the field."""
+    try:
+        _check_content(model)
+    except LapsimError as exc:
+        raise LapsimError(f"{path}: {model.model_kind} model: {exc}") from None
+    except (TypeError, ValueError, IndexError, AttributeError) as exc:
+        raise LapsimError(f"{path}: {model.model_kind} model: a field has a bad value ({exc})") from None
+
+
+_KEYPOINT_FINITE = ("mean_", "scale_", "components_", "explained_variance_", "keypoint_centers_", "symbol_centers_",
+                    "startprob_", "transmat_", "emissionprob_", "weights_", "generalized_trajectory_")
+
+
+def _check_content(model) -> None:
+    kind = model.model_kind
+    fields = type(model)._fitted_arrays
+    if kind == "keypoints":  # its per-demonstration diagnostics may hold NaN (key points a demo lacks)
+        fields = {f: a for f, a in fields.items() if f in _KEYPOINT_FINITE}
+    for field, attr in fields.items():
+        a = _arr(model, attr)
+        if a is not None and a.dtype.kind == "f" and not np.all(np.isfinite(a)):
+            raise LapsimError(f"field {field!r} holds NaN or infinite values")
+    if kind == "gmr":
+        K, D = model.K_, model.n_features_in_
+        if isinstance(K, bool) or not isinstance(K, int) or K < 1:
+            raise LapsimError(f"field 'K' must be a positive integer, got {K!r}")
+        if isinstance(D, bool) or not isinstance(D, int) or D < 1:
+            raise LapsimError(f"field 'n_features_in' must be a positive integer, got {D!r}")
+        _probabilities("priors", model.priors_)
+        _positive_definite("covariances", model.covariances_)
+        if _arr(model, "priors_latent_") is not None and model.priors_latent_.size:
+            _probabilities("priors_latent", model.priors_latent_)
+        if _arr(model, "covariances_latent_") is not None and model.covariances_latent_.size:
+            _positive_definite("covariances_latent", model.covariances_latent_)
+        _increasing("t", model.t_)
+        if model.t_.size < 2:
+            raise LapsimError(f"field 't' holds {model.t_.size} time(s); a trajectory needs at least 2")
+        _names("dim_names", model.dim_names_, D)
+        _names("dim_units", model.dim_units_, D)
+    elif kind == "curve_average":
+        _positive_number("rate", model.rate_, none=True)
+        if model.average_.shape[0] < 2:
+            raise LapsimError(f"field 'average' holds {model.average_.shape[0]} sample(s); at least 2 are needed")
+        if model.average_.shape[1] == 7:
+            norm = np.linalg.norm(model.average_[:, 3:7], axis=1)
+            if np.any(np.abs(norm - 1.0) > 1e-3):
+                raise LapsimError("field 'average' holds orientations that are not unit quaternions")
+    elif kind == "completion_recognizer":
+        _positive_number("rate", model.rate_)
+        _probabilities("startprob", model.startprob_)
+        _probabilities("transmat", model.transmat_)
+        _probabilities("weights", model.weights_)
+        if model.covariance_type == "diag":
+            if np.any(model.covars_ <= 0):
+                raise LapsimError("field 'covars' holds variances that are not positive")
+        else:
+            _positive_definite("covars", model.covars_)
+        if np.any(model.obs_scale_ <= 0):
+            raise LapsimError("field 'obs_scale' holds scales that are not positive")
+    elif kind == "keypoints":
+        _positive_number("rate", model.rate_, none=True)
+        for name in ("startprob", "transmat", "emissionprob"):
+            a = _arr(model, name + "_")
+            if a is not None and a.size:
+                _probabilities(name, a)
+        traj = _arr(model, "generalized_trajectory_")
+        if traj is None or traj.ndim != 2 or traj.shape[0] < 2:
+            raise LapsimError("field 'generalized_trajectory_' must be a (T, D) trajectory with T >= 2")
+        _increasing("generalized_time", np.asarray(model.generalized_time_, dtype=np.float64))
+        _names("feature_names_", model.feature_names_, traj.shape[1])

@@ -28,7 +28,7 @@ from sklearn.base import BaseEstimator
 
 from lapsim.errors import LapsimError
 from lapsim.io import json_ready
-from lapsim.learn._persist import load_model, save_model
+from lapsim.learn._persist import check_model_content, load_model, save_model
 
 __all__ = ["Estimator", "Param", "integer", "real", "options", "boolean", "mapping", "arm", "arm_list",
            "MODEL_KINDS", "load"]
@@ -231,10 +231,11 @@ class Estimator(BaseEstimator):
             setattr(model, attr, section[key])
         try:
             model._restore()
-        except (TypeError, ValueError, IndexError) as exc:
+        except (TypeError, ValueError, IndexError, AttributeError, KeyError, OverflowError) as exc:
             raise LapsimError(f"{what}: a field has a bad value ({exc})") from None
         except LapsimError as exc:
             raise LapsimError(f"{path}: {exc}") from None
+        check_model_content(model, path)  # the one content validation every reader goes through
         model.meta_ = meta
         return model
 

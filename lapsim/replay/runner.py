@@ -19,7 +19,9 @@ from lapsim.replay.plan import JointSegment, Plan
 from lapsim.replay.results import ReplayResult, ReplaySummary
 from lapsim.replay.sources import resolve_task
 
-__all__ = ["replay", "replay_many", "jitter_seeds"]
+__all__ = ["replay", "replay_many", "jitter_seeds", "MAX_REPLAYS"]
+
+MAX_REPLAYS = 100_000  # perturbed scenes of one replay_many (each takes seconds of simulation)
 
 
 def _initial_state(scene, arms) -> dict[str, Any]:
@@ -115,15 +117,19 @@ def replay(source: Any, task: Any, *, jitter_seed: int | None = None, demoset=No
 
 def jitter_seeds(seed: int, n: int) -> list[int]:
     """``n`` distinct scene jitter seeds drawn from ``seed`` (the same seed, the same list)."""
-    if not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise LapsimError(f"replay: seed must be a non-negative integer, got {seed!r}")
-    if not isinstance(n, (int, np.integer)) or n < 0:
-        raise LapsimError(f"replay: n must be a non-negative integer, got {n!r}")
-    state = np.random.SeedSequence(int(seed)).generate_state(max(2 * int(n), 1), dtype=np.uint32)
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2**63:
+        raise LapsimError(f"replay: seed must be a non-negative integer below 2**63, got {seed!r}")
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 0 <= n <= MAX_REPLAYS:
+        raise LapsimError(f"replay: n must be an integer in [0, {MAX_REPLAYS}], got {n!r}")
+    if n == 0:
+        return []
+    state = np.random.SeedSequence(int(seed)).generate_state(2 * int(n), dtype=np.uint32)
     out: list[int] = []
+    seen: set[int] = set()
     for v in state:
         v = int(v) % (2**31 - 1)
-        if v not in out:
+        if v not in seen:
+            seen.add(v)
             out.append(v)
         if len(out) == n:
             break
