@@ -10,7 +10,11 @@ import pytest
 from lapsim import geometry
 from lapsim.sim import props, puncture, suture
 
-MASS = 0.01  # needle mass of the physical scene (contacts on a 1 g body are too soft to reach 0.7 N)
+MASS = 0.01  # needle mass of the physical scene
+# the torque servo's gains, k dt^2 / I and c dt / I: at 0.3 (omega 274 rad/s, a 23 ms period) the servo
+# resonated with the thread's end bead (1 g on a 4 ms soft connect at the needle's tail) and the swing grew
+# (0.08, 0.24, 0.41 rad about a 0.1 rad target in 60 steps) until the hinge tore; at 0.1 it tracks to 2 mrad
+GAIN = 0.1
 
 
 def _bench(stitch: int = 0):
@@ -23,8 +27,9 @@ def _bench(stitch: int = 0):
     nd = props.add_needle(spec, f, pos=pos, quat=q, mass=MASS)
     th = suture.add_thread_tendon(spec, f, pad, tail_body=nd.tail_body, tail_pos=nd.initial_point(0.0))
     spec.worldbody.add_body(name="driver", mocap=True, pos=pos, quat=q)
-    spec.add_equality(type=mujoco.mjtEq.mjEQ_WELD, name="drive", name1="driver", name2=nd.body,
-                      objtype=mujoco.mjtObj.mjOBJ_BODY, solref=[0.004, 1.0])
+    drive = spec.add_equality(type=mujoco.mjtEq.mjEQ_WELD, name="drive", name1="driver", name2=nd.body,
+                              objtype=mujoco.mjtObj.mjOBJ_BODY, solref=[0.004, 1.0])
+    drive.data = suture.connect_data()  # anchor at the circle centre, relative pose taken at qpos0
     ps = puncture.add_suture_proxy(spec, pad, th, needle_body=nd.body, tip_site=nd.tip_site,
                                    needle_radius=nd.radius, needle_arc=nd.arc)
     m = spec.compile()
@@ -71,7 +76,7 @@ class Bench:
             qd = geometry.mj_mulquat(geometry.mj_negquat(q0), d.xquat[n])
             theta = 2 * np.arctan2(qd[3], qd[0])
             w = float(R[:, 2] @ d.cvel[n][:3])
-            tau = 0.3 * inertia_axis / 0.002 ** 2 * (omega * (k + 1) * 0.002 - theta) + 0.3 * inertia_axis / 0.002 * (omega - w)
+            tau = GAIN * inertia_axis / 0.002 ** 2 * (omega * (k + 1) * 0.002 - theta) + GAIN * inertia_axis / 0.002 * (omega - w)
             d.xfrc_applied[n, :3] = -MASS * m.opt.gravity
             d.xfrc_applied[n, 3:] = tau * R[:, 2]
             self.step()
@@ -91,11 +96,21 @@ def test_pad_dents_under_a_pressed_needle_and_springs_back():
     b = Bench()
     j = mujoco.mj_name2id(b.m, mujoco.mjtObj.mjOBJ_JOINT, f"{b.pad.entry_tiles[0]}/dent")
     adr = b.m.jnt_qposadr[j]
-    for _ in range(10):
+    g = b.p.tile_geom[b.p.entry_tiles[0]]
+    f6 = np.zeros(6)
+    force = 0.0
+    while force < 0.4:  # press the tip on the entry tile, short of the 0.7 N puncture
         b.d.mocap_quat[0] = geometry.mj_mulquat(b.q, geometry.z_rotation_quat(1.0 * b.d.time))
         b.step()
+        force = 0.0
+        for c in range(b.d.ncon):
+            if g in (b.d.contact[c].geom1, b.d.contact[c].geom2):
+                mujoco.mj_contactForce(b.m, b.d, c, f6)
+                force += f6[0]
+    assert not b.p.active_tiles
     dent = b.d.qpos[adr]
-    assert dent < -2e-4
+    # the tile is a Winkler spring: it dents by F / k (its damping and inertia take a little at 1 rad/s)
+    assert dent == pytest.approx(-force / 1000.0, rel=0.2), (dent, force)
     b.d.eq_active[b.drive] = 0
     b.d.mocap_pos[0] += [0, 0, 0.05]
     b.d.qpos[b.m.jnt_qposadr[b.m.body_jntadr[b.p.needle]]:][:3] += [0, 0, 0.03]  # lift the needle away
@@ -137,7 +152,6 @@ def test_thread_cut_free_slides_out_of_the_holes():
 # here, so that its marker is removed).
 
 
-@pytest.mark.xfail(strict=True, reason="issue 9, open: the inserted needle stalls under a ~2 mN m restoring torque about its hinge axis")
 def test_needle_turned_along_its_arc_enters_and_exits_near_the_marks():
     b = Bench()
     assert b.press_until_puncture()
@@ -150,7 +164,6 @@ def test_needle_turned_along_its_arc_enters_and_exits_near_the_marks():
     assert b.p.stage == 2 and st.threaded
 
 
-@pytest.mark.xfail(strict=True, reason="issue 9, open: two soft constraints in conflict load the hinge with only ~0.12 N, so no tear")
 def test_needle_pushed_sideways_is_resisted_then_tears():
     b = Bench()
     assert b.press_until_puncture()

@@ -7,7 +7,10 @@ Puncture (per stitch, on its entry tile)
     for taper needles, Maloney et al. 2025) while the needle's tip is over the tile and the tip's
     direction of travel (the arc's tangent at the tip) is within ``angle_tolerance`` (60 deg) of the
     inward normal. (A 11 mm needle through marks 14 mm apart enters at 50.5 deg from the normal: the
-    tolerance admits it with 10 deg to spare.) Elsewhere the pad is not punctured: it only dents.
+    tolerance admits it with 10 deg to spare.) Elsewhere the pad is not punctured: it only dents. The tiles'
+    contacts are stiff (:data:`lapsim.sim.suture.TILE_SOLREF`), so the tip reaches 0.7 N with ~0.12 mm
+    of contact depth and a 0.7 mm dent; the entry hole is where the needle's circle crosses the tile's top
+    face (not the tip's projection: the tip's centre line is then still ~0.3 mm above the face).
 
 Inserted needle: a hinge about its own circle's axis
     A rigid circular needle whose arc keeps passing through the puncture point and along its own track
@@ -23,13 +26,17 @@ Inserted needle: a hinge about its own circle's axis
 Tear
     The constraint force (``efc_force`` of the active connects) is measured every step: past
     ``tear_force`` (3 N resultant) or a twist of the needle's plane past ``tear_torque`` (0.01 N m) the
-    tissue tears: event ``tear``, the stitch fails, the hinge is released.
+    tissue tears: event ``tear``, the stitch fails, the hinge is released. Measured on the test bench
+    (10 g needle held by a 4 ms weld, pushed out of its plane at 20 mm/s): 2.8 N after 0.8 mm, torn at
+    3.2 N after 0.9 mm; turned along its arc the peak hinge force is 0.35 N, an order below the limit.
+    (The connects' anchors are set explicitly: MjSpec's default equality data puts a connect's anchor
+    1 m along body1's y axis; see :func:`lapsim.sim.suture.connect_data`.)
 
 Exit, withdrawal, completion
     The exit is where the tip comes up through the top face of the exit tile (event ``needle_exit``);
     its position and the entry's are measured in the tile's frame (so against the marks in the rest
-    state). Pulled back along its arc until the entry point is ahead of the tip, the needle leaves the
-    tissue (event ``needle_withdrawn``, the stitch can be tried again). Driven on until its tail has
+    state). Pulled back along its arc until the entry point is ``WITHDRAW_MARGIN`` (1 mm of arc) ahead
+    of the tip, the needle leaves the tissue (event ``needle_withdrawn``, the stitch can be tried again). Driven on until its tail has
     passed the exit, the needle is out: event ``stitch_done``, and the thread now runs through this
     stitch's two holes (if the stitches are done in order: the thread's stage tendon through holes
     ``0 .. 2i+1`` becomes the limited, drawn one).
@@ -51,13 +58,14 @@ import numpy as np
 
 from lapsim.errors import LapsimError
 from lapsim.sim.scenespec import Event
-from lapsim.sim.suture import FoamPadLayout, ThreadTendonLayout
+from lapsim.sim.suture import FoamPadLayout, ThreadTendonLayout, connect_data
 
 PUNCTURE_FORCE = 0.7  # N
 ANGLE_TOLERANCE = math.radians(60.0)
 TEAR_FORCE = 3.0  # N
 TEAR_TORQUE = 0.01  # N m
 AXIS_OFFSET = 0.005  # m
+WITHDRAW_MARGIN = 0.001  # m of arc: withdrawn when the entry hole is this far ahead of the tip
 _EQ = mujoco.mjtConstraint.mjCNSTR_EQUALITY
 _TLIM = mujoco.mjtConstraint.mjCNSTR_LIMIT_TENDON
 
@@ -98,8 +106,9 @@ def add_suture_proxy(spec: mujoco.MjSpec, pad: FoamPadLayout, thread: ThreadTend
             pair = []
             for part in ("centre", "axis"):
                 name = f"{tile}/hinge_{part}"
-                spec.add_equality(type=mujoco.mjtEq.mjEQ_CONNECT, name=name, name1=tile, name2=needle_body,
-                                  objtype=mujoco.mjtObj.mjOBJ_BODY, active=False, solref=[0.005, 1.0])
+                eq = spec.add_equality(type=mujoco.mjtEq.mjEQ_CONNECT, name=name, name1=tile, name2=needle_body,
+                                       objtype=mujoco.mjtObj.mjOBJ_BODY, active=False, solref=[0.005, 1.0])
+                eq.data = connect_data()  # placed at run time (_hinge_on)
                 pair.append(name)
             hinges.append(tuple(pair))
     return SutureSpec(needle_body=needle_body, tip_site=tip_site, needle_radius=float(needle_radius),
@@ -182,6 +191,22 @@ class SutureProxy:
         a = math.atan2(q[1], q[0])
         mid = self.spec.needle_arc / 2
         return (a - mid + math.pi) % (2 * math.pi) - math.pi + mid
+
+    def _arc_crossing(self, data, tile: int, tip_local: np.ndarray) -> np.ndarray:
+        """Where the needle's circle crosses ``tile``'s top face (tile frame, z = 0), the crossing nearest
+        the tip: the hole. The tip's own point is a wire radius and a contact depth above it when the
+        puncture force is reached (about 0.3 mm with the tiles' stiff contacts)."""
+        R = data.xmat[tile].reshape(3, 3).T @ data.xmat[self.needle].reshape(3, 3)
+        c = self._local(data, tile, data.xpos[self.needle])
+        r, arc = self.spec.needle_radius, self.spec.needle_arc
+        ax, ay = R[2, 0], R[2, 1]  # z(phi) = c_z + r (ax cos phi + ay sin phi)
+        amp = math.hypot(ax, ay)
+        if amp < 1e-9 or abs(c[2]) > r * amp:
+            return np.array([tip_local[0], tip_local[1], 0.0])
+        delta, half = math.atan2(ay, ax), math.acos(-c[2] / (r * amp))
+        phi = min((delta + half, delta - half), key=lambda f: abs((f - arc + math.pi) % (2 * math.pi) - math.pi))
+        p = c + r * (R[:, 0] * math.cos(phi) + R[:, 1] * math.sin(phi))
+        return np.array([p[0], p[1], 0.0])
 
     def _inside(self, q: np.ndarray, tol: float = 0.0) -> bool:
         return abs(q[0]) < self.half[0] + tol and abs(q[1]) < self.half[1] + tol and -2 * self.half[2] < q[2] < 0.0
@@ -270,10 +295,12 @@ class SutureProxy:
         t = float(data.time)
         tip = data.site_xpos[self.tip]
         if self.current is None:
-            self._try_puncture(model, data, tip, ev, t)
+            # a withdrawn (or torn-out) needle collides again once no part of it is in a tile; checked
+            # before the puncture test, which switches collisions off while the tip is still over the face
             if not self._collide and not any(self._inside(self._local(data, b, p), 0.0005)
                                              for b in self.tile_geom for p in self._arc_points(data)):
                 self._set_needle_collision(model, True)
+            self._try_puncture(model, data, tip, ev, t)
         else:
             self._inserted(model, data, tip, ev, t)
         self._thread(model, data)
@@ -303,7 +330,7 @@ class SutureProxy:
             inward = -data.xmat[tile].reshape(3, 3)[:, 2]
             if math.acos(float(np.clip(travel @ inward, -1, 1))) > self.spec.angle_tolerance:
                 continue
-            entry = np.array([q[0], q[1], 0.0])
+            entry = self._arc_crossing(data, tile, q)
             model.site_pos[self.holes[2 * i]] = entry
             st.entry, st.state = entry, "inserted"
             st.entry_error = float(np.linalg.norm((entry - self._marks[2 * i])[:2]))
@@ -340,7 +367,7 @@ class SutureProxy:
             self._prev_tip_z[xt] = float(qx[2]) if self._inside(qx, 0.0005) or qx[2] < 0 else 1.0
         entry_w = data.xpos[self.entry_tiles[i]] + data.xmat[self.entry_tiles[i]].reshape(3, 3) @ st.entry
         phi_e = self._needle_angle(data, entry_w)
-        if phi_e > self.spec.needle_arc and st.exit is None:
+        if phi_e > self.spec.needle_arc + WITHDRAW_MARGIN / self.spec.needle_radius and st.exit is None:
             st.state, st.entry, st.entry_error = "open", None, None
             self._release(data)
             ev.append(Event(t, "needle_withdrawn", "", str(i)))

@@ -45,6 +45,12 @@ from lapsim import geometry
 from lapsim.errors import LapsimError
 from lapsim.sim.props import BIT_DEFAULT, BIT_NEEDLE, TaskFrame
 
+# the tiles' contacts (they win over the needle's and the tools' by priority): a 4 ms time constant (2 dt)
+# instead of MuJoCo's 20 ms. With the default, a needle tip pressed into a tile sank 2 mm at 0.46 N
+# (~230 N/m: softer than the tile's own 1000 N/m spring) and slipped through the tile's side face before
+# it could reach the 0.7 N puncture force
+TILE_SOLREF = (0.004, 1.0)
+TILE_SOLIMP = (0.95, 0.99, 0.0005, 0.5, 2.0)
 BIT_PAD = 8  # the tiles' own type: nothing accepts it, so tiles touch only what they accept
 _BOX = mujoco.mjtGeom.mjGEOM_BOX
 _CYL = mujoco.mjtGeom.mjGEOM_CYLINDER
@@ -54,6 +60,17 @@ _SLIDE = mujoco.mjtJoint.mjJNT_SLIDE
 
 def _visual(body, **kw):
     return body.add_geom(contype=0, conaffinity=0, density=0, group=1, **kw)
+
+
+def connect_data(anchor: Sequence[float] = (0.0, 0.0, 0.0)) -> np.ndarray:
+    """An equality's data with its anchor at ``anchor`` (body1's frame). MjSpec's default data is a joint
+    equality's polynomial (0, 1, 0, ...): read as a connect it puts the anchor 1 m along body1's y axis,
+    which turns a point constraint on a bead into a 1 m lever (the needle stalled after 0.23 rad, when the
+    bead 0.23 m away drew the thread taut)."""
+    data = np.zeros(mujoco.mjNEQDATA)
+    data[0:3] = anchor
+    data[10] = 1.0  # a weld's torque scale (unused by a connect)
+    return data
 
 
 def _l(x) -> list[float]:
@@ -147,7 +164,8 @@ def add_foam_pad(spec: mujoco.MjSpec, frame: TaskFrame = TaskFrame(), *, prefix:
                 shade = 0.93 if (k + (row == "o")) % 2 else 0.9
                 g = b.add_geom(name=f"{name}/g", type=_BOX, size=[tile_u / 2 - 5e-5, hv - 5e-5, thick / 2],
                                pos=[0, 0, -thick / 2], rgba=[shade, 0.7, 0.6, 1], density=density,
-                               contype=BIT_PAD, conaffinity=BIT_DEFAULT | BIT_NEEDLE, friction=[1.0, 0.01, 0.001])
+                               contype=BIT_PAD, conaffinity=BIT_DEFAULT | BIT_NEEDLE, friction=[1.0, 0.01, 0.001],
+                               priority=1, solref=list(TILE_SOLREF), solimp=list(TILE_SOLIMP))
                 tiles.append(name)
                 geoms.append(g.name)
                 spec.add_exclude(bodyname1=base.name, bodyname2=name)
@@ -237,8 +255,9 @@ def add_thread_tendon(spec: mujoco.MjSpec, frame: TaskFrame, pad: FoamPadLayout,
         b.add_site(name=f"{prefix}/{name}", pos=[0, 0, 0], size=[radius, 0, 0], rgba=[0, 0, 0, 0])
         # a point constraint (a thread carries no torque): the bead's centre stays where it is at qpos0 in
         # ``other``'s frame
-        spec.add_equality(type=mujoco.mjtEq.mjEQ_CONNECT, name=f"{prefix}/{name}_weld", name1=b.name, name2=other,
-                          objtype=mujoco.mjtObj.mjOBJ_BODY, solref=[0.004, 1.0])
+        eq = spec.add_equality(type=mujoco.mjtEq.mjEQ_CONNECT, name=f"{prefix}/{name}_weld", name1=b.name,
+                               name2=other, objtype=mujoco.mjtObj.mjOBJ_BODY, solref=[0.004, 1.0])
+        eq.data = connect_data()
         beads.append(b)
     holes = [h for i in range(len(pad.entry_holes)) for h in (pad.entry_holes[i], pad.exit_holes[i])]
     stages = []
