@@ -234,7 +234,11 @@ class GMRModel(Estimator):
     ``reg_covar`` (EM ridge, in latent units), ``ridge`` (relative ridge of the projected covariances),
     ``max_iter``/``tol`` (EM), ``em`` ("lapsim": our vectorised EM, the same algorithm as scikit-learn's,
     or "sklearn": ``GaussianMixture`` itself), ``cov`` ("total" | "eq13"), ``missing`` ("error" | "drop"), ``meanshift``
-    (extra keyword arguments for AdaptiveMeanShift), ``random_state``.
+    (extra keyword arguments for AdaptiveMeanShift), ``random_state``; ``projection`` ("eq9": the paper's
+    projection of the latent components back to the original space; "moments": every component's mean and
+    covariance re-estimated in the original space from the latent responsibilities, so that what a truncated
+    PCA dropped stays in the generalized trajectory), ``select_k`` (None: K from the primitives; "bic": K from
+    a grid up to ``k_max`` by the Bayesian information criterion of k-means-started EM on [t, latent]).
 
     Fitted attributes (paper's names): ``priors_`` (K,), ``means_`` (K, 1+D) [t, X_s], ``covariances_``
     (K, 1+D, 1+D) in the original space; ``priors_latent_``, ``means_latent_``, ``covariances_latent_``;
@@ -254,6 +258,7 @@ class GMRModel(Estimator):
         "reg_covar": real(0.0), "ridge": real(0.0), "max_iter": integer(1), "tol": real(0.0),
         "cov": options("total", "eq13"), "em": options("lapsim", "sklearn"), "missing": options("error", "drop"),
         "meanshift": mapping(none=True), "random_state": integer(0, none=True),
+        "projection": options("eq9", "moments"), "select_k": options("bic", none=True), "k_max": integer(2),
     }
     _fitted_arrays = {
         "priors": "priors_", "means": "means_", "covariances": "covariances_", "priors_latent": "priors_latent_",
@@ -271,7 +276,8 @@ class GMRModel(Estimator):
                  variance: float = 0.95, bandwidth: float | None = None, bandwidth_rule: str = "distance",
                  bandwidth_pairs: int | None = None, standardize: bool = True, dtw_window: int | None = None, min_cluster: float = 0.005,
                  reg_covar: float = 1e-6, ridge: float = 1e-9, max_iter: int = 100, tol: float = 1e-3,
-                 cov: str = "total", em: str = "lapsim", missing: str = "error", meanshift: dict | None = None, random_state: int = 0):
+                 cov: str = "total", em: str = "lapsim", missing: str = "error", meanshift: dict | None = None, random_state: int = 0,
+                 projection: str = "eq9", select_k: str | None = None, k_max: int = 40):
         self.primitives = primitives
         self.n_components = n_components
         self.pca = pca
@@ -291,6 +297,13 @@ class GMRModel(Estimator):
         self.missing = missing
         self.meanshift = meanshift
         self.random_state = random_state
+        self.projection = projection
+        self.select_k = select_k
+        self.k_max = k_max
+
+    def _check_param_combination(self) -> None:
+        if self.select_k is not None and self.n_components is not None:
+            raise LapsimError("GMRModel: select_k chooses K itself; leave n_components=None")
 
     # -- fitting ---------------------------------------------------------------------------------------
     def fit(self, demos, labels=None, rate: float | None = None, times=None, *,
@@ -391,14 +404,19 @@ class GMRModel(Estimator):
 
         # 4. primitives
         t4 = _time.perf_counter()
-        labels_pts, n_modes, bws = self._primitives(x_s, h0)
-        labels_pts = self._dissolve_small(x_s, labels_pts)
-        timings["primitives"] = _time.perf_counter() - t4
-
-        # 5. GMM by EM on [t, x_s]
-        t5 = _time.perf_counter()
         data = np.column_stack([tt, x_s])
-        gm = self._em(data, labels_pts)
+        if self.select_k == "bic":
+            labels_pts, n_modes, bws, gm = self._select_bic(data, h0)
+            timings["primitives"] = _time.perf_counter() - t4
+            t5 = _time.perf_counter()
+        else:
+            labels_pts, n_modes, bws = self._primitives(x_s, h0)
+            labels_pts = self._dissolve_small(x_s, labels_pts)
+            timings["primitives"] = _time.perf_counter() - t4
+
+            # 5. GMM by EM on [t, x_s]
+            t5 = _time.perf_counter()
+            gm = self._em(data, labels_pts)
         timings["gmm"] = _time.perf_counter() - t5
 
         # 6. back to the original space (Eq. 9)
@@ -422,6 +440,15 @@ class GMRModel(Estimator):
         var_d = Ts.var(axis=0)
         ridge_d = float(self.ridge) * np.where(var_d > 0, var_d, 1.0)
         covs[:, 1:, 1:] += R + np.diag(ridge_d)[None, :, :]
+        if self.projection == "moments":
+            # the M-step in the original space with the latent E-step: exact for what the PCA dropped
+            full = np.column_stack([tt, Ts])
+            w = resp / np.maximum(nk, 1e-300)[None, :]
+            means = w.T @ full
+            cen = full[:, None, :] - means[None, :, :]
+            covs = np.einsum("nk,nki,nkj->kij", w, cen, cen)
+            covs[:, 0, 0] += self.reg_covar * float(np.var(tt))
+            covs[:, 1:, 1:] += np.diag(ridge_d + self.reg_covar * np.where(var_d > 0, var_d, 1.0))[None]
         covs = 0.5 * (covs + np.transpose(covs, (0, 2, 1)))
         timings["project"] = _time.perf_counter() - t6
 
@@ -471,6 +498,34 @@ class GMRModel(Estimator):
             labels, n_modes = km.labels_, K
             bws = np.full(x_s.shape[0], h0)
         return np.asarray(labels, dtype=np.int64), n_modes, bws
+
+    def _select_bic(self, data: np.ndarray, h0: float):
+        """K by BIC over a geometric grid 2..k_max: k-means on [t, latent] (t scaled to the latent spread), EM
+        from it, BIC = -2 log L + (free parameters) log n. Returns (labels, K, bandwidths, fitted mixture)."""
+        from sklearn.cluster import KMeans
+
+        n, p = data.shape
+        z = data.copy()
+        sd_t = float(np.std(z[:, 0]))
+        z[:, 0] *= math.sqrt(float(np.sum(np.var(z[:, 1:], axis=0)))) / (sd_t if sd_t > 0 else 1.0)
+        grid = np.unique(np.round(np.geomspace(2, int(self.k_max), 8)).astype(int))
+        best = None
+        for K in grid:
+            if K * (p + 1) > n:
+                break
+            lab = KMeans(n_clusters=int(K), n_init=1, random_state=self.random_state).fit(z).labels_
+            try:
+                gm = self._em(data, np.unique(lab, return_inverse=True)[1])
+            except LapsimError:
+                continue
+            n_par = K * (p + p * (p + 1) / 2) + K - 1
+            bic = -2.0 * n * float(gm.lower_bound_) + n_par * math.log(n)
+            if best is None or bic < best[0]:
+                best = (bic, lab, int(K), gm)
+        if best is None:
+            raise LapsimError("GMR: select_k='bic' found no mixture that EM could fit")
+        _, lab, K, gm = best
+        return np.asarray(lab, dtype=np.int64), K, np.full(n, h0), gm
 
     def _dissolve_small(self, x_s: np.ndarray, labels: np.ndarray) -> np.ndarray:
         n, d = x_s.shape
