@@ -102,7 +102,8 @@ def test_pipeline_without_pca_also_generalises(demos):
 # --- the pieces of the fitted model ------------------------------------------------------------------------
 
 
-def test_pca_is_the_eigen_decomposition_of_the_scaled_pooled_covariance(model, demos):
+def test_pca_is_the_eigen_decomposition_of_the_scaled_pooled_covariance(demos):
+    model = KeypointModel(rate=20.0, random_state=1, pca_scope="pooled").fit(demos)
     # standardize="pose" (default): positions and rotations each divided by their group's RMS standard deviation
     pooled = np.concatenate(_repaired(demos))
     sd = pooled.std(axis=0)
@@ -117,7 +118,7 @@ def test_pca_is_the_eigen_decomposition_of_the_scaled_pooled_covariance(model, d
 
 
 def test_pca_with_per_dimension_scaling_is_the_correlation_matrix_decomposition(demos):
-    m = KeypointModel(standardize="dim", n_keypoint_clusters=16, n_symbols=32, rate=20.0, random_state=0)
+    m = KeypointModel(standardize="dim", n_keypoint_clusters=16, n_symbols=32, rate=20.0, random_state=0, pca_scope="pooled")
     m.fit(demos[:4])
     pooled = np.concatenate(_repaired(demos[:4]))
     np.testing.assert_allclose(m.scale_, pooled.std(axis=0), rtol=1e-12)
@@ -127,7 +128,7 @@ def test_pca_with_per_dimension_scaling_is_the_correlation_matrix_decomposition(
 
 
 def test_pca_without_standardization_is_the_covariance_eigen_decomposition(demos):
-    m = KeypointModel(standardize="none", n_keypoint_clusters=16, n_symbols=32, rate=20.0, random_state=0)
+    m = KeypointModel(standardize="none", n_keypoint_clusters=16, n_symbols=32, rate=20.0, random_state=0, pca_scope="pooled")
     m.fit(demos[:4])
     pooled = np.concatenate(_repaired(demos[:4]))
     V = m.components_
@@ -137,7 +138,9 @@ def test_pca_without_standardization_is_the_covariance_eigen_decomposition(demos
 
 def test_states_are_key_points_of_the_min_distortion_demo_plus_one(model, demos):
     X = _repaired(demos)
-    Y = [((x - model.mean_) / model.scale_) @ model.components_ for x in X]
+    # the default PCA is per trajectory (paper 001, Sect. 3): every demonstration has its mean and components
+    assert model.components_.shape == (len(X), D, D)
+    Y = [((x - model.mean_[k]) / model.scale_) @ model.components_[k] for k, x in enumerate(X)]
     C = model.symbol_centers_
     brute = [np.mean(np.min(((y[:, None, :] - C[None]) ** 2).sum(axis=2), axis=1)) for y in Y]
     assert model.min_distortion_index_ == int(np.argmin(brute))
@@ -160,7 +163,7 @@ def test_bakis_structure_survives_em(model):
 
 def test_refined_key_points_are_the_viterbi_state_entries(model, demos):
     seqs = [model.symbols(x) for x in demos]
-    paths, _ = bakis_viterbi(seqs, model.startprob_, model.transmat_, model.emissionprob_)
+    paths, _ = bakis_viterbi(seqs, model.startprob_, model.transmat_, model.emissionprob_, model.end_state)
     for k, s in enumerate(paths):
         for j in range(1, model.n_states_):
             entry = np.flatnonzero(s == j)  # a skipped or never reached state has no key point
@@ -467,7 +470,8 @@ def test_fit_on_a_demo_set_uses_its_rate_and_tip_pose():
 
 
 def test_pca_with_fewer_components_rotates_onto_the_leading_axes(demos):
-    m = KeypointModel(n_components=2, n_keypoint_clusters=16, n_symbols=32, rate=20.0, random_state=0).fit(demos[:4])
+    m = KeypointModel(n_components=2, n_keypoint_clusters=16, n_symbols=32, rate=20.0, random_state=0,
+                      pca_scope="pooled").fit(demos[:4])
     assert m.components_.shape == (D, 2) and m.keypoint_centers_.shape == (16, 2)
     assert m.generalized_trajectory_.shape[1] == D  # values come from the original domain
 

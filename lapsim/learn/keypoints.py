@@ -103,7 +103,11 @@ class KeypointModel(Estimator):
     sklearn's threaded k-means was 5-7x slower than one thread; None leaves the libraries' default);
     ``random_state`` (seeds both k-means runs); ``standardize`` ("pose", "dim" or "none": the unit scaling before
     PCA); ``end_state`` (True: every path ends in the last state); ``max_gap_factor`` (1.5; None: no gap sites)
-    and ``weight_eps`` (1.0: e_0 of the weighting coefficients, as a fraction of the median set RMSE).
+    and ``weight_eps`` (1.0: e_0 of the weighting coefficients, as a fraction of the median set RMSE);
+    ``pca_scope`` ("trajectory": the paper's PCA of every demonstration on its own, Sect. 3, its own mean and
+    covariance; "pooled": one PCA of all demonstrations together, a common rotation that leaves k-means and DTW
+    as without PCA). With "trajectory", ``mean_`` is (M, D) and ``components_`` (M, D, n); the DTW alignment
+    is computed on the unit-scaled data in the common frame.
 
     Fitted attributes (trailing underscore): ``generalized_trajectory_`` (T_avg, D), ``generalized_time_`` (s if
     the rate is known, else samples), ``timings_`` (stage -> s, and "total"), ``n_states_``, ``transmat_``,
@@ -130,6 +134,7 @@ class KeypointModel(Estimator):
         "arm": arm(none=True), "space": options("tip", "joint"), "n_threads": integer(1, none=True),
         "random_state": integer(0, none=True), "standardize": options("pose", "dim", "none"), "end_state": boolean(),
         "max_gap_factor": real(1.0, none=True), "weight_eps": real(0.0, lo_open=True),
+        "pca_scope": options("trajectory", "pooled"),
     }.items()))
     _fitted_arrays = {name: name for name in _ARRAY_ATTRS}
     _fitted_ragged = {name: name for name in _RAGGED_ATTRS}
@@ -149,7 +154,7 @@ class KeypointModel(Estimator):
                  dtw_window: float | None = 0.1, rate: float | None = None, smoothing_unit: str = "second",
                  arm: str | None = None, space: str = "tip", n_threads: int | None = 1,
                  random_state: int | None = 0, standardize: str = "pose", end_state: bool = True,
-                 max_gap_factor: float | None = 1.5, weight_eps: float = 1.0):
+                 max_gap_factor: float | None = 1.5, weight_eps: float = 1.0, pca_scope: str = "trajectory"):
         self.n_keypoint_clusters = n_keypoint_clusters
         self.n_symbols = n_symbols
         self.pca = pca
@@ -177,6 +182,7 @@ class KeypointModel(Estimator):
         self.end_state = end_state
         self.max_gap_factor = max_gap_factor
         self.weight_eps = weight_eps
+        self.pca_scope = pca_scope
 
     # -- checks ------------------------------------------------------------------------------------------
     def _prepare(self, arrays: list[np.ndarray]) -> tuple[list[np.ndarray], list[list[dict]]]:
@@ -250,23 +256,22 @@ class KeypointModel(Estimator):
         bounds = np.r_[0, np.cumsum(lengths)]
         pooled = np.concatenate(X, axis=0)
         scale = _feature_scale(pooled, self.standardize)
-        if self.pca:
-            mean = pooled.mean(axis=0)
-            Z = (pooled - mean) / scale
-            cov = np.cov(Z, rowvar=False).reshape(D, D)
-            evals, evecs = np.linalg.eigh(cov)
-            order = np.argsort(evals)[::-1]
-            evals, evecs = evals[order], evecs[:, order]
-            flip = np.sign(evecs[np.argmax(np.abs(evecs), axis=0), np.arange(D)])
-            evecs = evecs * np.where(flip == 0, 1.0, flip)
-            nc = D if self.n_components is None else min(int(self.n_components), D)
-            components = evecs[:, :nc]
-            explained = np.clip(evals[:nc], 0.0, None)
-            Ypool = Z @ components
+        nc = D if self.n_components is None else min(int(self.n_components), D)
+        if self.pca and self.pca_scope == "trajectory":  # paper 001, Sect. 3: PCA applied on each trajectory
+            parts = [_pca(x / scale, nc) for x in X]
+            mean = np.stack([p[0] * scale for p in parts])
+            components = np.stack([p[1] for p in parts])
+            explained = np.stack([p[2] for p in parts])
+            Ypool = np.concatenate([p[3] for p in parts], axis=0)
+        elif self.pca:
+            m_s, components, explained, Ypool = _pca(pooled / scale, nc)
+            mean = m_s * scale
         else:
             mean, components, explained = np.zeros(D), np.eye(D), np.zeros(0)
             Ypool = pooled / scale
         Y = [Ypool[bounds[k] : bounds[k + 1]] for k in range(M)]
+        # DTW in one frame for every demonstration (per-trajectory PCA rotates each one differently)
+        Yd = Y if not (self.pca and self.pca_scope == "trajectory") else [x / scale for x in X]
         timings["preprocessing"] = time.perf_counter() - t0
 
         # 2. initial key points ---------------------------------------------------------------------------
@@ -324,7 +329,7 @@ class KeypointModel(Estimator):
                 w = None
                 if self.dtw_window is not None:
                     w = max(1, int(np.ceil(self.dtw_window * max(lengths[k], L_r))))
-                path = warping_path(Y[r], Y[k], window=w)
+                path = warping_path(Yd[r], Yd[k], window=w)
                 cnt = np.bincount(path[:, 1], minlength=lengths[k]).astype(np.float64)
                 u = np.bincount(path[:, 1], weights=path[:, 0].astype(float), minlength=lengths[k]) / cnt
                 wk = np.bincount(path[:, 0], weights=1.0 / cnt[path[:, 1]], minlength=L_r)
@@ -508,7 +513,11 @@ class KeypointModel(Estimator):
             raise LapsimError(f"trajectory has {a.shape[1]} dimensions, the model {self.n_features_in_}")
         from sklearn.metrics import pairwise_distances_argmin
 
-        return pairwise_distances_argmin(((a - self.mean_) / self.scale_) @ self.components_, self.symbol_centers_)
+        if np.ndim(self.components_) == 3:  # per-trajectory PCA: the trajectory's own
+            y = _pca(a / self.scale_, np.shape(self.components_)[2])[3]
+        else:
+            y = ((a - self.mean_) / self.scale_) @ self.components_
+        return pairwise_distances_argmin(y, self.symbol_centers_)
 
 
 def _demonstration_list(demos) -> list[np.ndarray]:
@@ -537,6 +546,20 @@ def _demonstration_list(demos) -> list[np.ndarray]:
             raise LapsimError(f"demonstration {k}: expected shape (T, D), got {a.shape}")
         out.append(a)
     return out
+
+
+def _pca(Z: np.ndarray, nc: int):
+    """PCA as paper 001 writes it: subtract the mean, covariance, eigenvectors by decreasing eigenvalue (sign:
+    largest entry positive), the first ``nc`` as the feature vector. Returns (mean, components (D, nc),
+    eigenvalues (nc,), scores (T, nc))."""
+    D = Z.shape[1]
+    mean = Z.mean(axis=0)
+    evals, evecs = np.linalg.eigh(np.cov(Z - mean, rowvar=False).reshape(D, D))
+    order = np.argsort(evals)[::-1]
+    evals, evecs = evals[order], evecs[:, order]
+    flip = np.sign(evecs[np.argmax(np.abs(evecs), axis=0), np.arange(D)])
+    evecs = evecs * np.where(flip == 0, 1.0, flip)
+    return mean, evecs[:, :nc], np.clip(evals[:nc], 0.0, None), (Z - mean) @ evecs[:, :nc]
 
 
 def _feature_scale(pooled: np.ndarray, how) -> np.ndarray:
