@@ -237,20 +237,43 @@ class CutSpec:
     close_below: float
     open_above: float
     radius: float
+    retraction: float = 0.0
+    retraction_time: float = 0.2
 
     def bind(self, model: mujoco.MjModel) -> "CutProxy":
         return CutProxy(self, model)
 
 
+#: Fraction of its rest length by which each stump of a divided duct shortens, for
+#: ``add_cut(..., retraction=STUMP_RETRACTION)``: living ducts and vessels are held axially pre-stretched
+#: by the tissue around them (in-vivo axial stretch of arteries about 1.1-1.6, Humphrey, Cardiovascular
+#: Solid Mechanics, 2002) and recoil when divided; 0.1 is an axial pre-stretch of 1.11, the low end.
+STUMP_RETRACTION = 0.1
+#: Time (s) over which a stump recoils to its retracted length (a linear ramp of the links' targets):
+#: elastic recoil of a cut vessel is over within a fraction of a second.
+STUMP_RETRACTION_TIME = 0.2
+
+
 def add_cut(spec: mujoco.MjSpec, arm: str, duct: DuctHandles, *, jaw_joint: str | None = None,
             holder_body: str | None = None, grasp_site: str | None = None, close_below: float = 0.15,
-            open_above: float = 0.4, radius: float = 0.006) -> CutSpec:
+            open_above: float = 0.4, radius: float = 0.006, retraction: float = 0.0,
+            retraction_time: float = STUMP_RETRACTION_TIME) -> CutSpec:
     """Declare a cut proxy: when the armed scissors close below ``close_below`` and an intact link of
     ``duct`` passes within ``radius`` (m) of the blade centre (the grasp site), that link's length
     equality is switched off (the duct is divided there) and its tendon hidden. Nothing is added to
-    the spec: the duct's link equalities already exist."""
+    the spec: the duct's link equalities already exist.
+
+    ``retraction`` (fraction, default 0: off; :data:`STUMP_RETRACTION` is the documented value): after
+    the first cut every intact link's target length is lowered (``eq_data[i, 0]`` of its tendon
+    equality, ``L - L0 = eq_data[i, 0]``) to ``(1 - retraction)`` of its rest length over
+    ``retraction_time`` seconds, so each stump recoils toward its attachment and the cut ends separate.
+    The bending springs spanning the cut link (a duct built with ``bending``) are removed at the cut."""
+    retraction = float(retraction)
+    if not 0.0 <= retraction < 0.5 or not float(retraction_time) > 0:
+        raise LapsimError(f"cut proxy {arm!r}: retraction must be in [0, 0.5) and retraction_time > 0, got "
+                          f"{retraction}, {retraction_time}")
     return CutSpec(JawNames.of(arm, jaw_joint, holder_body, grasp_site), duct, float(close_below),
-                   float(open_above), float(radius))
+                   float(open_above), float(radius), retraction, float(retraction_time))
 
 
 class CutProxy:
@@ -260,14 +283,27 @@ class CutProxy:
         self.jaw = _Jaw(model, spec.jaw, spec.close_below, spec.open_above, f"cut proxy {self.arm!r}")
         self.duct = spec.duct.bind(model)
         self.cuts: list[int] = []
+        self._recoil_from = np.inf  # time of the first cut when the stumps retract
 
     def reset(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
         data.eq_active[self.duct.eq_ids] = 1
         model.tendon_rgba[self.duct.tendon_ids] = self.duct.tendon_rgba0
+        if self.spec.retraction > 0:
+            model.eq_data[self.duct.eq_ids, 0] = 0.0
+        self.duct.restore_bending(model)
         self.cuts = []
+        self._recoil_from = np.inf
         self.jaw.reset(data)
 
+    def _recoil(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
+        u = min(1.0, (float(data.time) - self._recoil_from) / self.spec.retraction_time)
+        model.eq_data[self.duct.eq_ids, 0] = -u * self.spec.retraction * self.duct.rest_lengths
+        if u >= 1.0:
+            self._recoil_from = -np.inf  # done: the targets stay shortened until reset
+
     def update(self, model: mujoco.MjModel, data: mujoco.MjData) -> list[Event]:
+        if self._recoil_from > -np.inf and self._recoil_from < np.inf:
+            self._recoil(model, data)
         if not self.jaw.closing(self.jaw.angle(data)):
             return []
         link, t, dist = self.duct.nearest_link(data, data.site_xpos[self.jaw.site])
@@ -275,6 +311,9 @@ class CutProxy:
             return []
         data.eq_active[self.duct.eq_ids[link]] = 0
         model.tendon_rgba[self.duct.tendon_ids[link], 3] = 0.0
+        self.duct.cut_bending(model, link)
+        if self.spec.retraction > 0 and self._recoil_from == np.inf:
+            self._recoil_from = float(data.time)
         self.cuts.append(link)
         h = self.spec.duct
         arc = h.arc_position(link, t)
@@ -295,6 +334,7 @@ class ClipSpec:
     close_below: float
     open_above: float
     radius: float
+    squeeze: float | None = None
 
     def bind(self, model: mujoco.MjModel) -> "ClipProxy":
         return ClipProxy(self, model)
@@ -303,7 +343,7 @@ class ClipSpec:
 def add_clip(spec: mujoco.MjSpec, arm: str, duct: DuctHandles, *, n_clips: int = 1, jaw_joint: str | None = None,
              holder_body: str | None = None, grasp_site: str | None = None, close_below: float = 0.15,
              open_above: float = 0.4, radius: float = 0.006, clip_size=(0.0045, 0.0012, 0.0008),
-             clip_mass: float = 0.0005, rgba=(0.75, 0.75, 0.8, 1.0)) -> ClipSpec:
+             clip_mass: float = 0.0005, rgba=(0.75, 0.75, 0.8, 1.0), squeeze: float | None = None) -> ClipSpec:
     """Declare a clip applier's magazine of ``n_clips`` clips.
 
     Each clip ``{arm}/clip{c}`` is a small free body (visual only, no contacts) carried between the
@@ -312,7 +352,16 @@ def add_clip(spec: mujoco.MjSpec, arm: str, duct: DuctHandles, *, n_clips: int =
     site, the loaded clip is put on the duct axis at the nearest point and welded to the nearest free
     duct vertex (one inactive weld per clip and vertex is declared here); the next clip loads when the
     jaw opens past ``open_above``. ``clip_size`` are the clip box's half sizes (m).
+
+    ``squeeze`` (None: off; :data:`CLIP_SQUEEZE` is the documented value): the clip closes on the duct.
+    It is put on the nearest free vertex itself (at most half a link, 2 mm, from the closing point), that
+    vertex's collision sphere shrinks to ``squeeze`` times the duct radius, the two links beside it are
+    drawn that thin, and the clip's legs close to the squeezed thickness (their inner faces
+    ``2 squeeze r`` apart). The sphere makes the squeeze isotropic: the collision cross-section at the
+    clip is a circle of the flattened duct's half-thickness.
     """
+    if squeeze is not None and not 0.0 < float(squeeze) <= 1.0:
+        raise LapsimError(f"clip proxy {arm!r}: squeeze must be in (0, 1], got {squeeze}")
     if n_clips < 1:
         raise LapsimError(f"clip proxy {arm!r}: n_clips must be >= 1, got {n_clips}")
     jaw = JawNames.of(arm, jaw_joint, holder_body, grasp_site)
@@ -347,7 +396,14 @@ def add_clip(spec: mujoco.MjSpec, arm: str, duct: DuctHandles, *, n_clips: int =
         carry.append(f"{cname}/carry")
         attach.append(tuple(per_vertex))
     return ClipSpec(jaw, duct, tuple(clips), tuple(carry), tuple(attach), float(close_below), float(open_above),
-                    float(radius))
+                    float(radius), None if squeeze is None else float(squeeze))
+
+
+#: Radius left at a closed clip, as a fraction of the duct radius, for ``add_clip(..., squeeze=...)``:
+#: a closed ligating clip flattens the duct until the lumen is shut and the two walls touch, so the
+#: duct is two walls thick across the clip; with a 0.5 mm wall (cystic duct, 1-5 mm across) and the
+#: scene duct's 2.5 mm radius the half-thickness is 0.5 mm = 0.2 r.
+CLIP_SQUEEZE = 0.2
 
 
 class ClipProxy:
@@ -377,6 +433,15 @@ class ClipProxy:
         self.loaded = 0  # index of the clip between the jaws; len(clips) when the magazine is empty
         self.applied: list[tuple[str, int, float, float]] = []
         self._reload_pending = False
+        if spec.squeeze is not None:
+            h = spec.duct
+            self.vertex_geoms = np.array([_id(model, mujoco.mjtObj.mjOBJ_GEOM, f"{v}_geom", who)
+                                          for v in h.vertex_bodies])
+            self.vertex_size0 = np.array(model.geom_size[self.vertex_geoms])
+            self.tendon_width0 = np.array(model.tendon_width[self.duct.tendon_ids])
+            self.legs = np.array([[_id(model, mujoco.mjtObj.mjOBJ_GEOM, f"{c}/leg{i}", who) for i in (0, 1)]
+                                  for c in spec.clips])
+            self.leg_pos0 = np.array(model.geom_pos[self.legs])
 
     def reset(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
         """Every clip back between the jaws (carried), only the first visible."""
@@ -389,6 +454,10 @@ class ClipProxy:
             data.qvel[self.dadr[c]:self.dadr[c] + 6] = 0.0
             switch_on_weld(model, data, int(self.carry_ids[c]), self.carry_pos, self.carry_quat, 1.0)
             self._show(model, c, c == 0)
+        if self.spec.squeeze is not None:
+            model.geom_size[self.vertex_geoms] = self.vertex_size0
+            model.tendon_width[self.duct.tendon_ids] = self.tendon_width0
+            model.geom_pos[self.legs] = self.leg_pos0
         mujoco.mj_kinematics(model, data)
         self.loaded = 0
         self.applied = []
@@ -420,6 +489,9 @@ class ClipProxy:
         n = len(self.duct.vertex_ids)
         vertex = int(np.clip(link - 1 + int(round(t)), 0, n - 1))
         vbody = int(self.duct.vertex_ids[vertex])
+        if self.spec.squeeze is not None:
+            where = np.array(data.xpos[vbody])
+            self._squeeze(model, c, vertex)
         a = self.qadr[c]
         data.qpos[a:a + 3] = where
         data.qvel[self.dadr[c]:self.dadr[c] + 6] = 0.0
@@ -435,3 +507,14 @@ class ClipProxy:
         self._reload_pending = True
         return Event(float(data.time), "clip", self.arm,
                      f"duct={h.name} clip={self.spec.clips[c]} link={link} s={s:.4f} d={arc:.5f}")
+
+    def _squeeze(self, model: mujoco.MjModel, c: int, vertex: int) -> None:
+        """Clip ``c`` closes on duct vertex ``vertex``: its sphere and the two links beside it thin to
+        the squeezed radius, the clip's legs close onto it."""
+        r_sq = self.spec.squeeze * self.spec.duct.radius
+        model.geom_size[self.vertex_geoms[vertex], 0] = r_sq
+        model.tendon_width[self.duct.tendon_ids[vertex:vertex + 2]] = r_sq
+        for i, sign in ((0, -1.0), (1, 1.0)):
+            g = self.legs[c, i]
+            half = float(model.geom_size[g, 1])
+            model.geom_pos[g, 1] = sign * (r_sq + half)

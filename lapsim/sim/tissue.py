@@ -16,6 +16,15 @@ What holds the vertices together differs:
   Collision: one sphere of the duct radius per vertex; the tendons render the duct as a tube.
   Measured on the laptrainer (one core, 2 ms, instrument pressing): as fast as a 1-D flex with edge
   equality of the same vertices (about 31 000 vs 29 000 steps/s in one run), and it can be cut.
+  *Bending* (off by default, ``add_duct(..., bending=EI)``): the vertices move on world-aligned slides,
+  so the joint positions ``q`` are the vertices' displacements from the rest layout, and the discrete
+  curvature vector at point ``j``, ``c_j = p_{j-1} - 2 p_j + p_{j+1}``, minus its rest value, is exactly
+  a *fixed tendon* ``q_{j-1} - 2 q_j + q_{j+1}`` (one per axis). A tendon spring of stiffness
+  ``EI / l^3`` (``l`` the mean rest length of the two links at ``j``) on each is the discrete elastic
+  rod's bending energy ``EI |c_j - c_j^0|^2 / (2 l^3)`` about the rest shape: linear, passive (no
+  constraint rows), with the rest curvature fixed in the world frame (a small-rotation model, which the
+  attached anatomy, moving a few millimetres, keeps valid). Cutting a link removes the two bending
+  springs that span it (:meth:`BoundDuct.cut_bending`).
 - **Membrane** (:func:`add_membrane`, e.g. the gallbladder wall): a coarse 2-D flex (e.g. 5x5) whose
   edges keep their rest length through the flex edge equality (one ``mjEQ_FLEX`` constraint, the cheap
   reduced model measured in design.md section 3). Vertices on the pinned edges are static bodies fixed
@@ -42,6 +51,18 @@ from lapsim.errors import LapsimError
 
 TISSUE_CONTYPE = 2
 TISSUE_CONAFFINITY = 1
+
+#: Flexural rigidity EI of the cystic duct for ``add_duct(..., bending=DUCT_BENDING)``, N m^2.
+#: Estimate: a tube of outer radius 2.5 mm and wall 0.5 mm (cystic duct 1-5 mm across, Gray's Anatomy)
+#: has I = pi/4 (r_o^4 - r_i^4) = 1.8e-11 m^4; with a wall modulus E of about 1 MPa (soft biliary and
+#: vascular wall at low strain, 0.5-3 MPa) EI = 1.8e-5 N m^2. The value used is 1.0e-5 N m^2, a
+#: little below, because the springs are explicit: with 4 mm links and vertex inertia 5.7 g per slide
+#: (mass + armature) the stiffest curvature mode (16 EI / l^3) stays below the 2 ms step's stability
+#: limit (omega dt < 2) at EI < 2.3e-5 N m^2 (tests/test_duct_physics.py measures the recovery).
+DUCT_BENDING = 1.0e-5
+#: Damping of each curvature spring, N s/m: it removes the ring of the bent duct's recoil within a
+#: few tenths of a second (measured in tests/test_duct_physics.py); integrated implicitly.
+BEND_DAMPING = 0.05
 
 _DUCT_RGBA = (0.93, 0.82, 0.55, 1.0)
 _MEMBRANE_RGBA = (0.45, 0.62, 0.32, 1.0)
@@ -139,6 +160,11 @@ class DuctHandles:
     link_equalities: tuple[str, ...]
     rest_lengths: tuple[float, ...]
     radius: float
+    #: bending springs (empty without ``bending``): ``bend_points[i]`` is the point index ``j`` (in the
+    #: point list) of the curvature tendons ``bend_tendons[i] = (x, y, z)``; ``bending`` is EI (N m^2)
+    bend_points: tuple[int, ...] = ()
+    bend_tendons: tuple[tuple[str, str, str], ...] = ()
+    bending: float = 0.0
 
     @property
     def n_links(self) -> int:
@@ -176,6 +202,33 @@ class BoundDuct:
         self.eq_ids = np.array([ident(mujoco.mjtObj.mjOBJ_EQUALITY, e) for e in handles.link_equalities])
         self.rest_lengths = np.asarray(handles.rest_lengths, dtype=float)
         self.tendon_rgba0 = np.array(model.tendon_rgba[self.tendon_ids])
+        self.bend_points = np.asarray(handles.bend_points, dtype=int)
+        self.bend_ids = np.array([[ident(mujoco.mjtObj.mjOBJ_TENDON, t) for t in row] for row in handles.bend_tendons],
+                                 dtype=int).reshape(-1, 3)
+        self.bend_stiffness0 = np.array(model.tendon_stiffness[self.bend_ids])
+        self.bend_damping0 = np.array(model.tendon_damping[self.bend_ids])
+
+    def cut_bending(self, model: mujoco.MjModel, link: int) -> None:
+        """Remove the bending springs that span ``link`` (centred on its two end points): the two
+        stumps bend independently once it is cut."""
+        rows = np.flatnonzero((self.bend_points == link) | (self.bend_points == link + 1))
+        if rows.size:
+            model.tendon_stiffness[self.bend_ids[rows]] = 0.0
+            model.tendon_damping[self.bend_ids[rows]] = 0.0
+
+    def restore_bending(self, model: mujoco.MjModel) -> None:
+        if self.bend_ids.size:
+            model.tendon_stiffness[self.bend_ids] = self.bend_stiffness0
+            model.tendon_damping[self.bend_ids] = self.bend_damping0
+
+    def curvature(self, data: mujoco.MjData) -> np.ndarray:
+        """Discrete curvature (1/m) at the interior points ``1..n`` of the point list: the turning
+        angle between the two links at the point divided by their mean length."""
+        p = self.points(data)
+        a, b = p[1:-1] - p[:-2], p[2:] - p[1:-1]
+        la, lb = np.linalg.norm(a, axis=1), np.linalg.norm(b, axis=1)
+        cos = np.clip((a * b).sum(axis=1) / np.maximum(la * lb, 1e-18), -1.0, 1.0)
+        return np.arccos(cos) / np.maximum(0.5 * (la + lb), 1e-12)
 
     def points(self, data: mujoco.MjData) -> np.ndarray:
         """World positions (n+2, 3) of ``[anchor_a, v_0, ..., v_{n-1}, anchor_b]``."""
@@ -244,7 +297,8 @@ def add_duct(spec: mujoco.MjSpec, name: str, start, end, *, anchor_a: str = "wor
              n_vertices: int = 14, radius: float = 0.0025, mass: float = 0.02, slack: float = 0.04,
              damping: float = 0.05, armature_ratio: float = 3.0, solref=(0.01, 1.0),
              solimp=(0.995, 0.998, 0.001, 0.5, 2.0),
-             rgba=_DUCT_RGBA, collide: bool = True) -> DuctHandles:
+             rgba=_DUCT_RGBA, collide: bool = True, bending: float | None = None,
+             bending_damping: float = BEND_DAMPING) -> DuctHandles:
     """Add a cuttable duct of ``n_vertices`` free vertices from ``start`` to ``end`` (world coordinates).
 
     ``anchor_a``/``anchor_b``: bodies the ends are attached to (a site is added on each at the end
@@ -255,6 +309,13 @@ def add_duct(spec: mujoco.MjSpec, name: str, start, end, *, anchor_a: str = "wor
     (inertia without weight: it makes the mass-scaled soft constraints stiffer without more sag);
     ``solref``/``solimp`` are those of every link's length equality. The defaults give a duct of about
     500 N/m end to end (6 cm long), without chatter at 2 ms.
+
+    ``bending``: the duct's flexural rigidity EI (N m^2), or None (default) for a chain that bends
+    freely. Each interior point gets three fixed-tendon springs (module docstring) of stiffness
+    ``EI / l^3`` and damping ``bending_damping`` (N s/m, integrated implicitly by ``implicitfast``); a
+    point next to an anchor is included when the anchor body is static or moves on three world-aligned
+    slides (the gallbladder, a membrane vertex), otherwise skipped. :data:`DUCT_BENDING` is the
+    documented value to use.
     """
     if n_vertices < 2:
         raise LapsimError(f"duct {name!r}: n_vertices must be >= 2, got {n_vertices}")
@@ -288,9 +349,66 @@ def add_duct(spec: mujoco.MjSpec, name: str, start, end, *, anchor_a: str = "wor
         tendons.append(tname)
         equalities.append(ename)
         rest.append(float(np.linalg.norm(pts[k + 1] - pts[k])))
+    bend_points, bend_tendons = [], []
+    if bending is not None:
+        bending = float(bending)
+        if not np.isfinite(bending) or bending <= 0:
+            raise LapsimError(f"duct {name!r}: bending (EI, N m^2) must be a positive number, got {bending}")
+        # the translation joints (x, y, z) of every point of the list: None for a static anchor
+        point_joints = [_translation_joints(spec, anchor_a)]
+        point_joints += [tuple(f"{v}_{tag}" for tag in "xyz") for v in vertex_names]
+        point_joints.append(_translation_joints(spec, anchor_b))
+        for j in range(1, n_vertices + 1):
+            triple = point_joints[j - 1:j + 2]
+            if any(pj is False for pj in triple):
+                continue  # an anchor on a body that turns: no linear curvature spring there
+            l_mean = 0.5 * (rest[j - 1] + rest[j])
+            names3 = []
+            for axis, tag in enumerate("xyz"):
+                tname = f"{name}/bend{j}_{tag}"
+                ten = spec.add_tendon(name=tname, stiffness=bending / l_mean ** 3, damping=float(bending_damping),
+                                      springlength=[0.0, 0.0])
+                for pj, coef in zip(triple, (1.0, -2.0, 1.0)):
+                    if pj is not None:
+                        ten.wrap_joint(pj[axis], coef)
+                names3.append(tname)
+            bend_points.append(j)
+            bend_tendons.append(tuple(names3))
     return DuctHandles(name=name, vertex_bodies=tuple(vertex_names), anchor_sites=tuple(anchor_sites),
                        anchor_bodies=(anchor_a, anchor_b), link_tendons=tuple(tendons),
-                       link_equalities=tuple(equalities), rest_lengths=tuple(rest), radius=float(radius))
+                       link_equalities=tuple(equalities), rest_lengths=tuple(rest), radius=float(radius),
+                       bend_points=tuple(bend_points), bend_tendons=tuple(bend_tendons),
+                       bending=0.0 if bending is None else bending)
+
+
+def _translation_joints(spec: mujoco.MjSpec, body_name: str):
+    """The (x, y, z) slide joint names of a body that moves by world-aligned translation only (three
+    slides along x, y, z, parent the world); None for a static body (no joint up to the world); False
+    otherwise (a body that may turn: a curvature spring through it would not be linear)."""
+    if body_name == "world":
+        return None
+    body = spec.body(body_name)
+    chain, b = [], body
+    while b is not None and b.name != "world":
+        chain.append(b)
+        b = b.parent
+    if not any(len(c.joints) for c in chain):
+        return None
+    if len(chain) != 1 or len(body.joints) != 3:
+        return False
+    q = np.asarray(body.quat, dtype=float)
+    if not np.allclose(q / np.linalg.norm(q), [1, 0, 0, 0]):
+        return False
+    found = {}
+    for joint in body.joints:
+        if joint.type != mujoco.mjtJoint.mjJNT_SLIDE:
+            return False
+        axis = np.asarray(joint.axis, dtype=float)
+        axis = axis / np.linalg.norm(axis)
+        for k, tag in enumerate("xyz"):
+            if np.allclose(axis, np.eye(3)[k]):
+                found[tag] = joint.name
+    return tuple(found[t] for t in "xyz") if len(found) == 3 else False
 
 
 # -------------------------------------------------------------------------------------------- membrane

@@ -20,6 +20,14 @@ Options of both builders:
   ``[-jitter, jitter]`` per coordinate (``jitter`` defaults to 5 mm when a seed is given; ``jitter``
   without a seed uses seed 0), so replays can be tested on perturbed scenes.
 - ``n_vertices``: free vertices of the duct (default 14, 4 mm apart).
+- ``duct_bending``: the duct's flexural rigidity EI (N m^2; None, the default, for a duct that bends
+  freely; :data:`lapsim.sim.tissue.DUCT_BENDING` is the documented value), see
+  :func:`lapsim.sim.tissue.add_duct`.
+
+Physics building blocks that are off by default (the recorded demonstrations are made without them):
+``duct_bending`` (both scenes), ``stump_retraction`` (tissue division: the fraction by which the cut
+stumps recoil, :data:`lapsim.sim.proxies.STUMP_RETRACTION`), ``clip_squeeze`` (clip deployment: the
+radius fraction left at a closed clip, :data:`lapsim.sim.proxies.CLIP_SQUEEZE`).
 
 ``SceneSpec.tissue`` holds: ``duct`` (:class:`~lapsim.sim.tissue.DuctHandles`, end ``a`` at the
 gallbladder), ``membrane`` (clip scene: :class:`~lapsim.sim.tissue.MembraneHandles`), ``gallbladder`` and
@@ -229,7 +237,8 @@ def _duct_point(duct: tissue.DuctHandles, spec: mujoco.MjSpec, s: float) -> np.n
     return np.array([np.interp(target, arc, pts[:, i]) for i in range(3)])
 
 
-def build_tissue_division(seed: int | None = None, jitter: float | None = None, n_vertices: int = 14) -> SceneSpec:
+def build_tissue_division(seed: int | None = None, jitter: float | None = None, n_vertices: int = 14,
+                          duct_bending: float | None = None, stump_retraction: float = 0.0) -> SceneSpec:
     """``laptrainer_tissue_division``: the duct between the sprung gallbladder and the fixed base; left
     grasper (grasp proxy on the duct vertices and the gallbladder), right scissors (cut proxy)."""
     offset = _rng_offsets(seed, jitter)
@@ -244,11 +253,11 @@ def build_tissue_division(seed: int | None = None, jitter: float | None = None, 
     base = _add_base(spec, base_top, float(origin[2]))
     duct = tissue.add_duct(spec, "duct", neck, base_top + rot @ np.array([-0.008, 0.0, 0.0]),
                            anchor_a=gallbladder, anchor_b=base, n_vertices=n_vertices, mass=_DUCT_MASS,
-                           rgba=_DUCT_RGBA)
+                           rgba=_DUCT_RGBA, bending=duct_bending)
     _preload_springs(spec, duct, _DUCT_MASS)
     targets = duct.vertex_bodies + (gallbladder,)
     grasp = proxies.add_grasp(spec, "left", targets)
-    cut = proxies.add_cut(spec, "right", duct)
+    cut = proxies.add_cut(spec, "right", duct, retraction=stump_retraction)
     hold_point = _duct_point(duct, spec, 0.2)
     cut_point = _duct_point(duct, spec, 0.55)
     hold_body = min(duct.vertex_bodies, key=lambda v: float(np.linalg.norm(np.asarray(spec.body(v).pos) - hold_point)))
@@ -270,7 +279,8 @@ def build_tissue_division(seed: int | None = None, jitter: float | None = None, 
 
 def build_clip_deployment(seed: int | None = None, jitter: float | None = None, n_vertices: int = 14,
                           membrane_shape: tuple[int, int] = (5, 5), n_clips: int = 1,
-                          clip_zone: tuple[float, float] = (0.35, 0.65)) -> SceneSpec:
+                          clip_zone: tuple[float, float] = (0.35, 0.65), duct_bending: float | None = None,
+                          clip_squeeze: float | None = None) -> SceneSpec:
     """``laptrainer_clip_deployment``: gallbladder wall membrane (``membrane_shape`` vertices, pinned to
     the liver along its top and left edges) and the duct from its lower right corner to the base; left
     grasper (grasp proxy on the membrane and duct), right clip applier with ``n_clips`` clips; the duct
@@ -303,7 +313,8 @@ def build_clip_deployment(seed: int | None = None, jitter: float | None = None, 
     base = _add_base(spec, base_top, float(origin[2]))
     duct = tissue.add_duct(spec, "duct", neck + rot @ np.array([0.002, 0.0, -0.002]),
                            base_top + rot @ np.array([-0.008, 0.0, 0.0]), anchor_a=neck_body,
-                           anchor_b=base, n_vertices=n_vertices, mass=_DUCT_MASS, rgba=_DUCT_RGBA)
+                           anchor_b=base, n_vertices=n_vertices, mass=_DUCT_MASS, rgba=_DUCT_RGBA,
+                           bending=duct_bending)
     # the clip zone: a blue band on the duct (vertex spheres and links whose arc position is inside it)
     arc = np.concatenate([[0.0], np.cumsum(duct.rest_lengths)]) / duct.length
     for k, vname in enumerate(duct.vertex_bodies):
@@ -314,7 +325,7 @@ def build_clip_deployment(seed: int | None = None, jitter: float | None = None, 
             spec.tendon(tname).rgba = list(_ZONE_RGBA)
     targets = membrane.free_vertex_bodies + duct.vertex_bodies
     grasp = proxies.add_grasp(spec, "left", targets)
-    clip = proxies.add_clip(spec, "right", duct, n_clips=n_clips, rgba=_CLIP_RGBA)
+    clip = proxies.add_clip(spec, "right", duct, n_clips=n_clips, rgba=_CLIP_RGBA, squeeze=clip_squeeze)
     hold_vertex = membrane.vertex_bodies[(membrane.shape[1] // 2) * nu + nu // 2]
     looks = _visual_anatomy(spec)
     # the gallbladder body behind its grasped wall: neck at the duct end, fundus up toward the liver bed

@@ -1,0 +1,275 @@
+"""The duct and clip physics building blocks of issue 10 (off by default in the task scenes): a duct with
+bending stiffness, cut stumps that recoil, a clip that squeezes the duct and stays where it was put.
+
+Every answer is read from MuJoCo (vertex and clip poses, ray casts against the collision geometry,
+link lengths), with the block switched on and, where it says something, off for comparison."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+from test_tissue import DT, Rig, _duct_direction
+
+from lapsim.errors import LapsimError
+from lapsim.sim import proxies, tissue
+from lapsim.sim.scenes.laptrainer_tasks import build_clip_deployment, build_tissue_division
+
+
+# ----------------------------------------------------------------------------------------------- bending
+def _free_duct(bending, n=14):
+    """A 6 cm duct between two world anchors, no gravity, so that only the duct's own elasticity acts."""
+    spec = mujoco.MjSpec()
+    spec.option.timestep = DT
+    spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    spec.option.gravity = [0.0, 0.0, 0.0]
+    h = tissue.add_duct(spec, "duct", [0.0, 0.0, 0.05], [0.06 / 1.04, 0.0, 0.05], n_vertices=n, bending=bending)
+    m = spec.compile()
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    return h, m, d
+
+
+def _bump(m, d, duct, amplitude):
+    """Displace the free vertices sideways (world y) by a half-sine bump of ``amplitude`` (m)."""
+    n = len(duct.vertex_ids)
+    for k, v in enumerate(duct.vertex_ids):
+        d.qpos[m.jnt_qposadr[m.body_jntadr[v] + 1]] = amplitude * np.sin(np.pi * (k + 1) / (n + 1))
+    mujoco.mj_forward(m, d)
+
+
+@pytest.mark.parametrize("bending", [None, tissue.DUCT_BENDING])
+def test_a_bent_duct_returns_to_its_rest_shape_only_with_bending_stiffness(bending):
+    h, m, d = _free_duct(bending)
+    duct = h.bind(m)
+    p0 = duct.points(d).copy()
+    c0 = duct.curvature(d).copy()
+    _bump(m, d, duct, 0.005)
+    bent = np.linalg.norm(duct.points(d) - p0, axis=1).max()
+    assert bent > 0.004 and duct.curvature(d).max() > c0.max() + 3.0  # bent: peak curvature up 4.7 1/m
+    for _ in range(int(1.0 / DT)):
+        mujoco.mj_step(m, d)
+    dev = np.linalg.norm(duct.points(d) - p0, axis=1).max()
+    curv = np.abs(duct.curvature(d) - c0).max()
+    assert sum(w.number for w in d.warning) == 0
+    if bending is None:  # a chain with slack keeps any shape it is given
+        assert dev > 0.5 * bent
+    else:  # within 1 s back to its rest line, to a tenth of a millimetre and 1 1/m
+        assert dev < 1e-4 and curv < 1.0
+
+
+def test_bending_springs_have_the_documented_stiffness():
+    """The curvature springs' restoring force on a displaced middle vertex is EI / l^3 times the
+    displacement times 6 (the middle point is in three curvature triples, coefficients 1, -2, 1)."""
+    h, m, d = _free_duct(tissue.DUCT_BENDING)
+    duct = h.bind(m)
+    k = len(duct.vertex_ids) // 2
+    adr = m.jnt_qposadr[m.body_jntadr[duct.vertex_ids[k]] + 1]
+    dof = m.jnt_dofadr[m.body_jntadr[duct.vertex_ids[k]] + 1]
+    d.qpos[adr] = 1e-4
+    mujoco.mj_forward(m, d)
+    rest = np.asarray(h.rest_lengths)
+    l = 0.5 * (rest[k] + rest[k + 1])
+    expected = -6.0 * tissue.DUCT_BENDING / l ** 3 * 1e-4
+    assert d.qfrc_passive[dof] == pytest.approx(expected, rel=0.05)
+    assert len(h.bend_points) == len(h.vertex_bodies) and h.bending == tissue.DUCT_BENDING
+    with pytest.raises(LapsimError, match="bending"):
+        _free_duct(-1.0)
+
+
+def _grasp_and_pull_sideways(rig):
+    hold = rig.world(rig.ss.tissue["hold_point"])
+    rig.grasp("left", lambda: hold)
+    rig.go("left", hold + [0.0, 0.012, 0.006], handle=0.0)
+    rig.run(0.6)
+
+
+def test_a_grasped_duct_with_bending_stiffness_bends_smoothly_instead_of_kinking():
+    kinks = {}
+    for bending in (None, tissue.DUCT_BENDING):
+        rig = Rig(build_tissue_division(duct_bending=bending))
+        c0 = rig.duct.curvature(rig.d).copy()
+        _grasp_and_pull_sideways(rig)
+        assert rig.kinds() == ["grasp"] and rig.warnings() == 0
+        kinks[bending] = np.abs(rig.duct.curvature(rig.d) - c0).max()
+    # measured: about 240 1/m (a kink at the jaws) without, about 90 1/m with bending
+    assert kinks[tissue.DUCT_BENDING] < 0.6 * kinks[None]
+
+
+def test_the_default_scenes_have_no_bending_springs():
+    for builder in (build_tissue_division, build_clip_deployment):
+        ss = builder()
+        assert ss.tissue["duct"].bend_tendons == ()
+        assert ss.spec.compile().ntendon == ss.tissue["duct"].n_links
+
+
+# ---------------------------------------------------------------------------------------- cut stumps
+def _cut(rig):
+    cut_rest = rig.world(rig.ss.tissue["cut_point"])
+
+    def on_duct():
+        k, t, _ = rig.duct.nearest_link(rig.d, cut_rest)
+        p = rig.duct.points(rig.d)
+        return p[k] + t * (p[k + 1] - p[k])
+
+    rig.straddle("right", on_duct, _duct_direction(rig, cut_rest), close=False)
+    rig.set("right", handle=0.0)
+    rig.run(0.1)
+    assert rig.kinds()[-1] == "cut"
+    rig.go("right", rig.site("right/grasp") + [0.01, -0.01, 0.02], handle=0.9)  # scissors out of the way
+    return rig.duct.cut_links(rig.d)[0]
+
+
+def _stumps(rig, k):
+    """(gap between the cut ends, polyline length of stump a and of stump b, distance of each cut end
+    from its stump's attachment), metres."""
+    p = rig.duct.points(rig.d)
+    lengths = np.linalg.norm(np.diff(p, axis=0), axis=1)
+    return (float(np.linalg.norm(p[k + 1] - p[k])), float(lengths[:k].sum()), float(lengths[k + 1:].sum()),
+            float(np.linalg.norm(p[k] - p[0])), float(np.linalg.norm(p[k + 1] - p[-1])))
+
+
+@pytest.mark.parametrize("bending", [None, tissue.DUCT_BENDING])
+def test_cut_stumps_recoil_toward_their_attachments_and_the_ends_separate(bending):
+    rig = Rig(build_tissue_division(stump_retraction=proxies.STUMP_RETRACTION, duct_bending=bending))
+    k = _cut(rig)
+    gap0, _, _, end_a0, end_b0 = _stumps(rig, k)
+    rest = np.asarray(rig.ss.tissue["duct"].rest_lengths)
+    rig.run(0.5)
+    gap, len_a, len_b, end_a, end_b = _stumps(rig, k)
+    assert rig.warnings() == 0 and rig.kinds() == ["cut"]
+    assert gap > gap0 + 0.005  # the two cut ends apart by more than 5 mm beyond where they were cut
+    # each stump shortened by the documented 10 % (to within 1.5 % of its rest length) ...
+    assert len_a == pytest.approx((1 - proxies.STUMP_RETRACTION) * rest[:k].sum(), rel=0.015)
+    assert len_b == pytest.approx((1 - proxies.STUMP_RETRACTION) * rest[k + 1:].sum(), rel=0.015)
+    # ... and its cut end drew back toward the stump's attachment (measured: 2 mm each)
+    assert end_a < end_a0 - 0.001 and end_b < end_b0 - 0.001
+    if bending is not None:  # the springs across the cut are gone, the others stay
+        duct = rig.duct
+        spans = (duct.bend_points == k) | (duct.bend_points == k + 1)
+        assert not rig.m.tendon_stiffness[duct.bend_ids[spans]].any()
+        assert rig.m.tendon_stiffness[duct.bend_ids[~spans]].all()
+
+
+def test_without_retraction_the_stumps_keep_their_length_and_reset_restores_the_duct():
+    rig = Rig(build_tissue_division())
+    k = _cut(rig)
+    rig.run(0.5)
+    _, len_a, len_b, _, _ = _stumps(rig, k)
+    rest = np.asarray(rig.ss.tissue["duct"].rest_lengths)
+    assert len_a > 0.99 * rest[:k].sum() and len_b > 0.99 * rest[k + 1:].sum()
+    # retraction then reset: the link targets are the rest lengths again
+    rig = Rig(build_tissue_division(stump_retraction=proxies.STUMP_RETRACTION, duct_bending=tissue.DUCT_BENDING))
+    _cut(rig)
+    rig.run(0.3)
+    assert (rig.m.eq_data[rig.duct.eq_ids, 0] < 0).all()
+    for p in rig.px:
+        p.reset(rig.m, rig.d)
+    assert not rig.m.eq_data[rig.duct.eq_ids, 0].any()
+    assert np.array_equal(rig.m.tendon_stiffness[rig.duct.bend_ids], rig.duct.bend_stiffness0)
+    with pytest.raises(LapsimError, match="retraction"):
+        build_tissue_division(stump_retraction=0.7)
+
+
+# ------------------------------------------------------------------------------------------------- clip
+def _clip_rig(squeeze=proxies.CLIP_SQUEEZE, bending=None):
+    ss = build_clip_deployment(clip_squeeze=squeeze, duct_bending=bending)
+    rig = Rig(ss)
+    hold_body = rig.m.body(ss.tissue["hold_body"]).id
+    rig.grasp("left", lambda: rig.d.xpos[hold_body].copy())
+    lift = rig.d.xpos[hold_body].copy()
+    rig.go("left", lift + [-0.004, -0.004, 0.008], handle=0.0)
+    rig.run(0.4)
+    aim = rig.world(ss.tissue["clip_point"])
+
+    def on_duct():
+        k, t, _ = rig.duct.nearest_link(rig.d, aim)
+        p = rig.duct.points(rig.d)
+        return p[k] + t * (p[k + 1] - p[k])
+
+    rig.straddle("right", on_duct, _duct_direction(rig, aim))
+    assert rig.kinds() == ["grasp", "clip"]
+    rig.set("right", handle=0.9)
+    rig.go("right", rig.site("right/grasp") + [0.015, -0.01, 0.02], handle=0.9)
+    rig.run(0.3)
+    return rig, lift, rig.m.body(ss.tissue["clips"][0]).id
+
+
+def _ray_radius(rig, centre, tangent, exclude):
+    """The duct's collision radius at ``centre`` measured by casting rays from 1 cm away toward the axis
+    in 8 directions perpendicular to ``tangent``: (smallest radius, geoms hit)."""
+    e1 = np.cross(tangent, [0.0, 0.0, 1.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(tangent, e1)
+    radii, hit = [], set()
+    geomid = np.zeros(1, dtype=np.int32)
+    for a in np.linspace(0, 2 * np.pi, 8, endpoint=False):
+        u = np.cos(a) * e1 + np.sin(a) * e2
+        start = centre + 0.01 * u
+        dist = mujoco.mj_ray(rig.m, rig.d, start, -u, np.array([0, 1, 0, 0, 0, 0], dtype=np.uint8), 0, exclude,
+                             geomid)
+        if dist >= 0:
+            radii.append(0.01 - dist)
+            hit.add(int(geomid[0]))
+    return min(radii), hit
+
+
+def test_a_clip_squeezes_the_duct_to_the_documented_fraction_of_its_radius():
+    rig, _, clip = _clip_rig()
+    r = rig.ss.tissue["duct"].radius
+    p = rig.duct.points(rig.d)
+    centre = rig.d.xpos[clip].copy()
+    j = int(np.argmin(np.linalg.norm(p[1:-1] - centre, axis=1))) + 1  # the clipped vertex (point index)
+    assert np.linalg.norm(p[j] - centre) < 2e-4  # the clip sits on that vertex, on the duct axis
+    tangent = (p[j + 1] - p[j - 1]) / np.linalg.norm(p[j + 1] - p[j - 1])
+    squeezed, hit = _ray_radius(rig, centre, tangent, clip)
+    assert hit == {rig.m.geom(f"{rig.ss.tissue['duct'].vertex_bodies[j - 1]}_geom").id}
+    assert squeezed == pytest.approx(proxies.CLIP_SQUEEZE * r, abs=2e-5)  # 0.5 mm of 2.5 mm
+    # two vertices away the duct is round and whole
+    other, _ = _ray_radius(rig, p[j + 2], tangent, clip)
+    assert other == pytest.approx(r, abs=5e-5)
+    # the clip's legs closed onto it: their inner faces are the squeezed thickness apart
+    legs = [rig.m.geom(f"{rig.ss.tissue['clips'][0]}/leg{i}").id for i in (0, 1)]
+    y = rig.d.xmat[clip].reshape(3, 3)[:, 1]
+    half = rig.m.geom_size[legs[0], 1]
+    faces = abs(float((rig.d.geom_xpos[legs[1]] - rig.d.geom_xpos[legs[0]]) @ y)) - 2 * half
+    assert faces == pytest.approx(2 * proxies.CLIP_SQUEEZE * r, abs=1e-6)
+    # reset: the duct is round again everywhere
+    for px in rig.px:
+        px.reset(rig.m, rig.d)
+    mujoco.mj_forward(rig.m, rig.d)
+    round_again, _ = _ray_radius(rig, rig.duct.points(rig.d)[j], tangent, clip)
+    assert round_again == pytest.approx(r, abs=5e-5)
+
+
+@pytest.mark.parametrize("bending", [None, tissue.DUCT_BENDING])
+def test_a_squeezing_clip_keeps_its_place_along_the_duct_when_the_duct_is_moved(bending):
+    rig, lift, clip = _clip_rig(bending=bending)
+    h = rig.ss.tissue["duct"]
+    rest = np.asarray(h.rest_lengths)
+    arc = np.concatenate([[0.0], np.cumsum(rest)])
+
+    def place():
+        """(rest arc position in m, distance from the axis) of the clip on the duct as it lies now."""
+        p = rig.duct.points(rig.d)
+        a, b = p[:-1], p[1:]
+        ab = b - a
+        t = np.clip(((rig.d.xpos[clip] - a) * ab).sum(axis=1) / (ab * ab).sum(axis=1), 0, 1)
+        dist = np.linalg.norm(a + t[:, None] * ab - rig.d.xpos[clip], axis=1)
+        k = int(np.argmin(dist))
+        return arc[k] + t[k] * rest[k], dist[k]
+
+    s0, _ = place()
+    c0 = rig.d.xpos[clip].copy()
+    places = []
+
+    def pull(t):
+        if int(round(t / DT)) % 10 == 0:
+            rig.go("left", lift + [-0.004 - 0.012 * np.sin(4 * t), -0.004, 0.008 + 0.01 * np.sin(3 * t)], handle=0.0)
+        places.append(place())
+
+    rig.run(1.5, each=pull)
+    s, dist = np.array(places).T
+    assert np.linalg.norm(rig.d.xpos[clip] - c0) > 0.002  # the duct moved, and the clip with it ...
+    assert np.abs(s - s0).max() < 5e-4 and dist.max() < 5e-4  # ... the clip stayed put on it, within 0.5 mm
+    assert rig.kinds() == ["grasp", "clip"] and rig.warnings() == 0
