@@ -69,3 +69,14 @@ def test_default_sets_are_the_shipped_ones_from_any_folder(tmp_path, monkeypatch
     hmc = parser.parse_args(["reproduce", "hmc-table"])
     for path in (hmc.pin_set, hmc.suture_set, shipped_set("tissue_division")):
         assert (Path(path) / MANIFEST_NAME).is_file(), path
+
+
+def test_a_reader_that_goes_away_ends_the_command_quietly():
+    """`lapsim scenes | head -1`: the closed pipe ends the command without a traceback."""
+    proc = subprocess.Popen([sys.executable, "-m", "lapsim", "scenes", "laptrainer"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE)
+    proc.stdout.close()
+    err = proc.stderr.read().decode()
+    proc.wait(timeout=120)
+    assert "Traceback" not in err and "BrokenPipeError" not in err, err
+    assert proc.returncode == 141

@@ -141,6 +141,29 @@ def test_gmr_one_arm_tip_space_and_subtask(demoset, tmp_path):
     assert values.shape[0] == int(np.sum(ref.label == 1))
 
 
+def test_param_sets_declared_estimator_parameters(demoset, tmp_path, capsys):
+    from lapsim.learn import load
+
+    parser = argparse.ArgumentParser()
+    add_learn_arguments(parser)
+    args = parser.parse_args([str(demoset), "--method", "gmr", "--arm", "left", "--out", str(tmp_path / "m.npz"),
+                              "--param", "projection=moments", "--param", "n_components=3",
+                              "--param", "primitives=kmeans"])
+    assert run_learn(args) == 0
+    model = load(tmp_path / "m.npz")
+    assert model.projection == "moments" and model.n_components == 3 and model.K_ == 3
+    for bad, match in ((["--param", "nope=1"], "unknown parameter 'nope'"),
+                       (["--param", "projection=xyz"], "parameter projection must be one of"),
+                       (["--param", "projection"], "expected NAME=VALUE"),
+                       (["--param", "tol=[1]"], "VALUE must be a number"),
+                       (["--param", "tol=1", "--param", "tol=2"], "given twice")):
+        out = tmp_path / "never.npz"
+        a = parser.parse_args([str(demoset), "--method", "gmr", "--out", str(out), *bad])
+        with pytest.raises(LapsimError, match=match):
+            run_learn(a)
+        assert not out.exists()
+
+
 # ------------------------------------------------------------------------------------------------ others
 
 def test_keypoints_csv_is_pose_and_matches_model(demoset, tmp_path):

@@ -80,16 +80,47 @@ def add_learn_arguments(parser: argparse.ArgumentParser) -> None:
                         help="export the generalized trajectory as CSV (a time column t in s and the input's "
                              "column names)")
     parser.add_argument("--seed", type=int, default=0, help="seed of every random choice (default: %(default)s)")
+    parser.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                        help="set one of the estimator's declared parameters (repeatable); VALUE is a JSON scalar "
+                             "(3, 0.5, true, null) or a bare word, e.g. --param projection=moments --param "
+                             "select_k=bic for gmr, --param pca_scope=pooled for keypoints")
 
 
 def run_learn(args: argparse.Namespace) -> int:
     """Handler of ``lapsim learn``: fit, write, print a short summary. Errors raise LapsimError."""
     rep = learn(args.demos, args.method, args.out, primitives=args.primitives, pca=not args.no_pca, arm=args.arm,
                 space=args.space, subtask=args.subtask, report=args.report, figures=args.figures,
-                trajectory_csv=args.trajectory_csv, seed=args.seed)
+                trajectory_csv=args.trajectory_csv, seed=args.seed, params=parse_params(args.param))
     for line in summary_lines(rep):
         print(line)
     return 0
+
+
+def _with_params(model, params: dict):
+    """``model`` with the ``--param`` values set (unknown names are refused by ``set_params``)."""
+    if params:
+        model.set_params(**params)
+    return model
+
+
+def parse_params(items: Sequence[str]) -> dict:
+    """``NAME=VALUE`` options (``--param``) into a dict; the estimator checks names and values when it fits."""
+    out: dict = {}
+    for item in items:
+        name, sep, text = str(item).partition("=")
+        name = name.strip()
+        if not sep or not name.isidentifier():
+            raise LapsimError(f"--param {item!r}: expected NAME=VALUE, e.g. --param projection=moments")
+        if name in out:
+            raise LapsimError(f"--param {name}: given twice")
+        try:
+            value = json.loads(text)
+        except ValueError:
+            value = text  # a bare word: the string itself
+        if isinstance(value, (dict, list)):
+            raise LapsimError(f"--param {name}: VALUE must be a number, true/false, null or a word, not {text!r}")
+        out[name] = value
+    return out
 
 
 def summary_lines(rep: dict) -> list[str]:
@@ -324,8 +355,9 @@ def gmr_rms(mean, aligned, names: Sequence[str], units: Sequence[str]) -> dict:
 
 def learn(demos, method: str, out, *, primitives: str | None = None, pca: bool = True, arm: str | None = None,
           space: str | None = None, subtask=None, report=None, figures=None, trajectory_csv=None,
-          seed: int = 0) -> dict:
+          seed: int = 0, params: dict | None = None) -> dict:
     """Fit ``method`` on the set ``demos`` and write the model to ``out``; returns the report (also written).
+    ``params``: more of the estimator's declared parameters (``--param NAME=VALUE``).
 
     See the module docstring for the methods and options. Every problem raises one LapsimError before anything
     of the user's is replaced."""
@@ -381,7 +413,7 @@ def learn(demos, method: str, out, *, primitives: str | None = None, pca: bool =
     fit = {"gmr": _learn_gmr, "keypoints": _learn_keypoints, "average": _learn_average,
            "recognizer": _learn_recognizer}[method]
     model, extra, csv_data, figs = fit(ds, k, arm=arm, space=space, primitives=primitives, pca=pca, seed=seed,
-                                       timings=timings, want_figures=fig_dir is not None)
+                                       timings=timings, want_figures=fig_dir is not None, params=dict(params or {}))
     rep.update(extra)
     if csv_path is not None and csv_data is not None:
         csv_payload = csv_bytes(*csv_data)
@@ -412,7 +444,7 @@ def learn(demos, method: str, out, *, primitives: str | None = None, pca: bool =
 
 # ------------------------------------------------------------------------------------------- per method
 
-def _learn_gmr(ds, k, *, arm, space, primitives, pca, seed, timings, want_figures):
+def _learn_gmr(ds, k, *, arm, space, primitives, pca, seed, timings, want_figures, params):
     from lapsim.learn.gmr import GMRModel
 
     space = space or "joint"
@@ -421,7 +453,7 @@ def _learn_gmr(ds, k, *, arm, space, primitives, pca, seed, timings, want_figure
     arms = [arm] if arm is not None else list(ds.arms)
     arrays, labels, times, names, units = gmr_inputs(ds, arms, space)
     t0 = time.perf_counter()
-    model = GMRModel(primitives=primitives or "adaptive", pca=pca, random_state=int(seed))
+    model = _with_params(GMRModel(primitives=primitives or "adaptive", pca=pca, random_state=int(seed)), params)
     model.fit(arrays, labels, times=times, names=names, units=units)
     timings["fit"] = time.perf_counter() - t0
     t0 = time.perf_counter()
@@ -463,7 +495,7 @@ def keypoint_display(arrays: Sequence[np.ndarray], space: str, units: Sequence[s
     return [display_scaled(a, u) for a in arrays]
 
 
-def _learn_keypoints(ds, k, *, arm, space, primitives, pca, seed, timings, want_figures):
+def _learn_keypoints(ds, k, *, arm, space, primitives, pca, seed, timings, want_figures, params):
     from lapsim.learn.adapters import demoset_arrays
     from lapsim.learn.keypoints import KeypointModel
     from lapsim.learn.kp_metrics import cumulative_rmse
@@ -473,7 +505,7 @@ def _learn_keypoints(ds, k, *, arm, space, primitives, pca, seed, timings, want_
         ds = restrict_to_subtask(ds, k)
     arm = arm or ds.arms[0]
     t0 = time.perf_counter()
-    model = KeypointModel(pca=pca, arm=arm, space=space, random_state=int(seed)).fit_demoset(ds)
+    model = _with_params(KeypointModel(pca=pca, arm=arm, space=space, random_state=int(seed)), params).fit_demoset(ds)
     timings["fit"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     data = demoset_arrays(ds, arm=arm, space=space, orientation=space == "tip")
@@ -520,7 +552,7 @@ def _first_automatable(ds) -> int:
                       "subtask (manifest field 'automatable' marks none); name the subtask to average with --subtask")
 
 
-def _learn_average(ds, k, *, arm, space, primitives, pca, seed, timings, want_figures):
+def _learn_average(ds, k, *, arm, space, primitives, pca, seed, timings, want_figures, params):
     from lapsim.learn.adapters import curves_from_demos
     from lapsim.learn.averaging import CurveAverager
     from lapsim.learn.kp_metrics import cumulative_rmse
@@ -529,7 +561,7 @@ def _learn_average(ds, k, *, arm, space, primitives, pca, seed, timings, want_fi
     arm = arm or ds.arms[0]
     curves = curves_from_demos(ds, k, arm)
     t0 = time.perf_counter()
-    model = CurveAverager(rate=ds.rate, subtask=k, arm=arm).fit(curves)
+    model = _with_params(CurveAverager(rate=ds.rate, subtask=k, arm=arm), params).fit(curves)
     timings["fit"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     avg = np.asarray(model.average_)
@@ -554,7 +586,7 @@ def _learn_average(ds, k, *, arm, space, primitives, pca, seed, timings, want_fi
     return model, extra, (model.t_, avg, names[: avg.shape[1]]), figs
 
 
-def _learn_recognizer(ds, k, *, arm, space, primitives, pca, seed, timings, want_figures):
+def _learn_recognizer(ds, k, *, arm, space, primitives, pca, seed, timings, want_figures, params):
     from lapsim.learn.adapters import segment_pairs
     from lapsim.learn.recognition import CompletionRecognizer
     from lapsim.learn.recognition_eval import evaluate_recognition
@@ -569,7 +601,7 @@ def _learn_recognizer(ds, k, *, arm, space, primitives, pca, seed, timings, want
                           "automatable one (manifest field 'automatable')")
     arms = [arm] if arm is not None else None
     t0 = time.perf_counter()
-    model = CompletionRecognizer(subtask=k, arms=arms, random_state=int(seed)).fit_demoset(ds)
+    model = _with_params(CompletionRecognizer(subtask=k, arms=arms, random_state=int(seed)), params).fit_demoset(ds)
     timings["fit"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     manual, automated, s = segment_pairs(ds, k, arms)
