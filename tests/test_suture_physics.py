@@ -120,11 +120,21 @@ def test_pad_dents_under_a_pressed_needle_and_springs_back():
     assert abs(b.d.qpos[adr]) < 2e-5
 
 
-def _pull_end(b, force_dir, magnitude, steps):
+def _pull_end(b, direction, max_force, steps, speed=0.1, k=100.0, c=0.3):
+    """Pull the thread's free end as a grasper would: toward a point moving at ``speed`` (m/s) along
+    ``direction`` through a hand impedance (k N/m, c N s/m: explicit on the 1 g bead, so k dt^2 / m = 0.4
+    and c dt / m = 0.6, inside the explicit limits) with the force capped at ``max_force``. (A bare force
+    ramp let the bead reach 1.5 m/s over the slack and snap the stitch shut: the gap fell to 0.2 mm and
+    rebounded to 0.6 mm.)"""
     bead = b.p.end_bead
+    adr = b.m.body_dofadr[bead]
+    x0 = b.d.xpos[bead].copy()
     gaps, tens = [], []
-    for k in range(steps):
-        b.d.xfrc_applied[bead, :3] = force_dir * magnitude * min(1.0, (k + 1) / (0.6 * steps))
+    for i in range(steps):
+        target = x0 + direction * speed * (i + 1) * b.m.opt.timestep
+        f = k * (target - b.d.xpos[bead]) - c * b.d.qvel[adr:adr + 3] - b.m.body_mass[bead] * b.m.opt.gravity
+        n = np.linalg.norm(f)
+        b.d.xfrc_applied[bead, :3] = f if n <= max_force else f * max_force / n
         b.step()
         gaps.append(b.p.gap(b.d, 0))
         tens.append(b.p.tension(b.d))
@@ -182,22 +192,22 @@ def test_needle_pushed_sideways_is_resisted_then_tears():
     assert b.p.stitches[0].state == "torn" and not b.p.active_tiles
 
 
-@pytest.mark.xfail(strict=True, reason="issue 9, open: the gap rebounds ~0.14 mm when the thread goes taut")
 def test_pulled_thread_narrows_the_gap_monotonically_until_it_stops():
     b = Bench()
     b.p.thread_through(b.m, b.d, 1)
     b.p.cut(b.d)
-    b.d.eq_active[b.drive] = 0
-    # move the needle out of the way, hold it there
+    # move the needle out of the way (placed, not dragged across the pad), hold it there
     b.d.mocap_pos[0] += [0, 0.06, 0.03]
-    b.d.eq_active[b.drive] = 1
+    b.d.qpos[b.m.jnt_qposadr[b.m.body_jntadr[b.p.needle]]:][:3] += [0, 0.06, 0.03]
     mujoco.mj_forward(b.m, b.d)
-    gaps, tens = _pull_end(b, np.array([0.0, 0.3, 1.0]) / np.linalg.norm([0, 0.3, 1]), 3.0, 1500)
+    gaps, tens = _pull_end(b, np.array([0.0, 0.3, 1.0]) / np.linalg.norm([0, 0.3, 1]), 3.0, 1600)
     taut = np.flatnonzero(tens > 1e-3)
     assert taut.size, "the thread never became taut"
     g = gaps[taut[0]:]
     assert np.all(np.diff(g) < 2e-6), np.diff(g).max()  # monotone (to solver noise)
     assert gaps[0] - g[-1] > 0.002  # the 3 mm gap closes by more than 2 mm
+    assert g[-1] > -0.0005  # the edges meet and press into each other (foam), they do not pass
+    assert tens[-1] > 2.5  # at the grasper's full pull
     assert abs(g[-1] - g[-50]) < 2e-5  # and stops
     length = b.d.ten_length[b.p.stages[b.p.stage]]
     assert length < 1.03 * b.p.spec.thread.length

@@ -11,7 +11,9 @@ The foam pad (:func:`add_foam_pad`)
     foundation, ``dent_stiffness`` N/m per tile of 10 x 11 mm, i.e. a foam of E = k h / A ~ 110 kPa
     over the 12 mm thickness) and, in the edge row, a slide joint across the incision
     (``edge_stiffness`` N/m) limited so that the two edges can be drawn together until they touch
-    (the gap closes, it does not overlap). Both joints are damped (about 0.5 of critical) and carry an
+    (the gap closes; the near-hard, overdamped limits of :data:`LIMIT_SOLREF` let the edges press
+    0.23 mm into each other at a 3 N thread tension and do not bounce: pulled at 0.1 m/s, the gap at a
+    stitch narrows monotonically to 0.3 um, and is shut at 0.85 N). Both joints are damped (about 0.5 of critical) and carry an
     armature of 4 g so that the explicit spring stays well inside the stability limit at dt = 2 ms
     (omega dt ~ 0.9 for the dent). Tiles collide with the robot (bit 1) and the needle (bit 2); they
     do not collide with each other or with the tray (explicit excludes).
@@ -51,6 +53,11 @@ from lapsim.sim.props import BIT_DEFAULT, BIT_NEEDLE, TaskFrame
 # it could reach the 0.7 N puncture force
 TILE_SOLREF = (0.004, 1.0)
 TILE_SOLIMP = (0.95, 0.99, 0.0005, 0.5, 2.0)
+# the tiles' joint limits (edges touching, the dent's floor): near-hard (impedance 0.99) with a 4 ms time
+# constant. MuJoCo's default (20 ms, 0.9) on a 5 g tile is a spring of a few N/m: a 0.8 N thread drove the
+# edges 7.5 mm through each other (a gap of -6 mm)
+LIMIT_SOLREF = (0.004, 2.0)
+LIMIT_SOLIMP = (0.99, 0.999, 0.0002, 0.5, 2.0)
 BIT_PAD = 8  # the tiles' own type: nothing accepts it, so tiles touch only what they accept
 _BOX = mujoco.mjtGeom.mjGEOM_BOX
 _CYL = mujoco.mjtGeom.mjGEOM_CYLINDER
@@ -153,14 +160,16 @@ def add_foam_pad(spec: mujoco.MjSpec, frame: TaskFrame = TaskFrame(), *, prefix:
                 name = f"{prefix}/{side}{row}_{k}"
                 b = base.add_body(name=name, pos=[u, vc, top])
                 jz = b.add_joint(name=f"{name}/dent", type=_SLIDE, axis=[0, 0, 1], stiffness=dent_stiffness,
-                                 damping=2.0, armature=armature, range=[-0.0045, 0.0005], limited=1)
+                                 damping=2.0, armature=armature, range=[-0.0045, 0.0005], limited=1,
+                                 solref_limit=list(LIMIT_SOLREF), solimp_limit=list(LIMIT_SOLIMP))
                 dents.append(jz.name)
                 if row == "e":
                     # the edge moves toward the incision (+v for L, -v for R) until the edges touch
                     close = gap / 2
                     rng = [-0.001, close] if side == "L" else [-close, 0.001]
                     b.add_joint(name=f"{name}/across", type=_SLIDE, axis=[0, 1, 0], stiffness=edge_stiffness,
-                                damping=1.5, armature=armature, range=rng, limited=1)
+                                damping=1.5, armature=armature, range=rng, limited=1,
+                                solref_limit=list(LIMIT_SOLREF), solimp_limit=list(LIMIT_SOLIMP))
                 shade = 0.93 if (k + (row == "o")) % 2 else 0.9
                 g = b.add_geom(name=f"{name}/g", type=_BOX, size=[tile_u / 2 - 5e-5, hv - 5e-5, thick / 2],
                                pos=[0, 0, -thick / 2], rgba=[shade, 0.7, 0.6, 1], density=density,
