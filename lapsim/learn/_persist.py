@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
@@ -118,6 +118,8 @@ def check_model_content(model, path) -> None:
         raise LapsimError(f"{path}: {model.model_kind} model: a field has a bad value ({exc})") from None
 
 
+MAX_MODEL_SECONDS = 3600.0  # a learned trajectory lasts minutes; a longer one is a damaged file
+
 _KEYPOINT_FINITE = ("mean_", "scale_", "components_", "explained_variance_", "keypoint_centers_", "symbol_centers_",
                     "startprob_", "transmat_", "emissionprob_", "weights_", "generalized_trajectory_")
 
@@ -146,6 +148,9 @@ def _check_content(model) -> None:
         _increasing("t", model.t_)
         if model.t_.size < 2:
             raise LapsimError(f"field 't' holds {model.t_.size} time(s); a trajectory needs at least 2")
+        if float(model.t_[-1] - model.t_[0]) > MAX_MODEL_SECONDS or abs(float(model.t_[0])) > MAX_MODEL_SECONDS:
+            raise LapsimError(f"field 't' spans {float(model.t_[0]):g}..{float(model.t_[-1]):g} s; a model's "
+                              f"trajectory lies within {MAX_MODEL_SECONDS:g} s")
         _names("dim_names", model.dim_names_, D)
         _names("dim_units", model.dim_units_, D)
     elif kind == "curve_average":
@@ -177,5 +182,29 @@ def _check_content(model) -> None:
         traj = _arr(model, "generalized_trajectory_")
         if traj is None or traj.ndim != 2 or traj.shape[0] < 2:
             raise LapsimError("field 'generalized_trajectory_' must be a (T, D) trajectory with T >= 2")
-        _increasing("generalized_time", np.asarray(model.generalized_time_, dtype=np.float64))
+        n_avg = model.n_samples_avg_
+        if isinstance(n_avg, bool) or not isinstance(n_avg, int) or not 2 <= n_avg <= traj.shape[0]:
+            raise LapsimError(f"field 'n_samples_avg_' is {n_avg!r}; expected an integer in [2, {traj.shape[0]}]")
         _names("feature_names_", model.feature_names_, traj.shape[1])
+
+
+_TIP_DIMS = tuple(f"tip_{c}" for c in ("x", "y", "z", "rx", "ry", "rz", "qw", "qx", "qy", "qz"))
+
+
+def check_model_robot(model, path, robots: Mapping[str, tuple[Sequence[str], Sequence[str]]]) -> None:
+    """For a reader that drives or draws a robot (replay, review): the model's dimension names must be
+    ``{arm}/{joint}`` (or ``{arm}/tip_*``) of one arm of a known robot. ``robots``: name -> (arms, joints)."""
+    kind = model.model_kind
+    if kind == "gmr":
+        names, field = list(model.dim_names_ or []), "dim_names"
+    elif kind == "keypoints" and model.feature_names_ and model.space_ != "tip":
+        names, field = list(model.feature_names_), "feature_names_"
+    else:
+        return
+    for n in names:
+        arm, sep, joint = str(n).partition("/")
+        ok = [r for r, (arms, joints) in robots.items() if sep and arm in arms and (joint in joints or joint in _TIP_DIMS)]
+        if not ok:
+            known = "; ".join(f"{r}: arms {', '.join(a)}, joints {', '.join(j)}" for r, (a, j) in robots.items())
+            raise LapsimError(f"{path}: {kind} model: field {field!r} entry {n!r} is not a joint of a known robot "
+                              f"({known})")

@@ -39,6 +39,7 @@ from lapsim.demos import (
 )
 from lapsim.errors import LapsimError
 from lapsim.io import atomic_write_bytes, load_json
+from lapsim.record.csvcells import check_out_dir, check_rate_agrees, exact_times, strict_float
 
 _LENGTH = {"m": 1.0, "cm": 1e-2, "mm": 1e-3}
 _ANGLE = {"rad": 1.0, "deg": math.pi / 180.0}
@@ -93,7 +94,10 @@ class _Mapping:
             raise LapsimError(f"{w}: field 'rate' must be a positive number of Hz, got {rate!r}")
         if rate is None and self.time_column is None:
             raise LapsimError(f"{w}: field 'time' and field 'rate' both missing; give a time column or a rate")
-        self.rate = None if rate is None else float(rate)
+        if rate is not None and not 1e-3 <= rate <= 1e5:
+            raise LapsimError(f"{w}: the rate {rate!r} Hz ({'--rate' if rate_override is not None else 'field rate'})"
+                              " is outside 0.001..100000 Hz")
+        self.rate, self.rate_overridden = (None if rate is None else float(rate)), rate_override is not None
         self.subtasks = raw.get("subtasks", ["all"])
         if not isinstance(self.subtasks, list) or not self.subtasks or not all(
                 isinstance(s, str) and s for s in self.subtasks):
@@ -297,11 +301,10 @@ class _Table:
                                       f"this column may not have gaps")
                 out[i] = np.nan
                 continue
-            try:
-                v = float(cell)
-            except ValueError:
+            v = strict_float(cell)
+            if v is None:
                 raise LapsimError(f"{self.path}: data row {i + 1}, column {column!r} ({field}): {cell!r} is not a "
-                                  f"number") from None
+                                  f"number")
             if math.isinf(v):
                 raise LapsimError(f"{self.path}: data row {i + 1}, column {column!r} ({field}) is infinite")
             out[i] = v
@@ -397,15 +400,16 @@ def _convert(path: Path, m: _Mapping, say: Callable[[str], None]) -> Demonstrati
     T = len(table.rows)
     mp = m.path
     if m.time_column is not None:
-        t = table.numbers(m.time_column, "time", mp, allow_missing=False) * m.time_scale
+        table.numbers(m.time_column, "time", mp, allow_missing=False)  # the cell checks
+        t, t0 = exact_times(table.cells(m.time_column, "time", mp), m.time_scale, str(path), m.time_column)
         dt = np.diff(t)
         if np.any(dt <= 0):
             i = int(np.argmax(dt <= 0)) + 1
             raise LapsimError(f"{path}: data row {i + 1}, column {m.time_column!r} (time): time is not strictly "
                               f"increasing ({t[i - 1]:.6g} s then {t[i]:.6g} s)")
-        time_source = f"column {m.time_column!r}"
-        t0 = float(t[0])
-        t = t - t0  # demonstrations start at t = 0; the log's first time is kept in meta.source.t0
+        time_source = f"column {m.time_column!r}"  # t starts at 0; the log's first time is in meta.source.t0
+        if m.rate is not None:
+            check_rate_agrees(m.rate, t, str(path), "--rate" if m.rate_overridden else f"{mp} field 'rate'")
     else:
         t = np.arange(T) / m.rate
         time_source = f"rate {m.rate:g} Hz"
@@ -617,6 +621,7 @@ def import_csv(csv_path: str | os.PathLike | Sequence[str | os.PathLike], mappin
             raise LapsimError(f"{out}: already holds {what}; import into a new or empty folder (nothing was written)")
     elif not (out.parent if str(out.parent) else Path(".")).is_dir():
         raise LapsimError(f"{out}: the folder {out.parent} does not exist")
+    check_out_dir(out)
 
     demos = [_convert(p, mapping, say) for p in paths]  # everything read and checked before any write
     joint_units = demos[0].meta.pop("_joint_units")
@@ -642,7 +647,10 @@ def import_csv(csv_path: str | os.PathLike | Sequence[str | os.PathLike], mappin
                                                                     "sources": [p.name for p in paths]}})
     created = not out.exists()
     if created:
-        out.mkdir()
+        try:
+            out.mkdir()
+        except OSError as exc:
+            raise LapsimError(f"{out}: cannot create the output folder ({exc.strerror or exc})") from None
     written: list[Path] = []
     try:
         for name, payload in payloads:

@@ -59,6 +59,10 @@ def failed_demonstration(task, name: str, meta: dict, reason: str) -> Demonstrat
                          joint_names=tuple(scene.actuated_joint_names), arms=tuple(scene.arms))
 
 
+MIN_RECORD_RATE = 1.0  # Hz: slower gives a handful of samples per demonstration
+MAX_RECORD_RATE = 500.0  # Hz: the physics samples no faster (lapsim.tasks.base.perform)
+
+
 def joint_units(joint_names) -> tuple[str, ...]:
     """'m' for the slide joints (insertion), 'rad' for the others."""
     return tuple("m" if n.endswith("/insertion") else "rad" for n in joint_names)
@@ -70,9 +74,19 @@ def record_task(task_name: str, n: int, out_dir, *, subject_name: str = "S1", se
     """Record ``n`` successful demonstrations of a task by a synthetic subject into ``out_dir``."""
     from lapsim.record.recorder import record_set
 
+    import math
+
+    from lapsim.errors import LapsimError
+
     task = get_task(task_name)
     subject(subject_name)  # checks the name
-    rate = float(rate or task.rate)
+    if rate is None:
+        rate = task.rate
+    if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not math.isfinite(rate) \
+            or not MIN_RECORD_RATE <= rate <= MAX_RECORD_RATE:
+        raise LapsimError(f"--rate {rate!r}: the sampling rate must be a number of Hz in "
+                          f"[{MIN_RECORD_RATE:g}, {MAX_RECORD_RATE:g}] (nothing was written)")
+    rate = float(rate)
     scene = task.make_scene()
     names = tuple(scene.actuated_joint_names)
     producer = TaskProducer(task_name, subject_name, rate, variability)

@@ -44,6 +44,9 @@ from lapsim.io import atomic_write_bytes, json_ready
 
 Producer = Callable[[int, int], Demonstration]
 
+MAX_DEMOS = 100_000  # demonstrations of one set (each takes seconds to perform)
+MAX_WORKERS = 256
+
 
 @dataclass(frozen=True)
 class RecordSummary:
@@ -109,13 +112,16 @@ def record_set(producer: Producer, n: int, out_dir: str | os.PathLike, *, task: 
     ``2 n + 10``) bounds the indices tried; fewer successes than ``n`` by then is an error (the set
     written so far stays valid and marked incomplete)."""
     t0 = time.perf_counter()
-    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
-        raise LapsimError(f"--n {n!r}: the number of demonstrations must be a positive integer")
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 1 <= n <= MAX_DEMOS:
+        raise LapsimError(f"--n {n!r}: the number of demonstrations must be a positive integer, at most {MAX_DEMOS}")
     n = int(n)
-    if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
-        raise LapsimError(f"--workers {workers!r}: must be a positive integer")
+    if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or not 1 <= workers <= MAX_WORKERS:
+        raise LapsimError(f"--workers {workers!r}: must be a positive integer, at most {MAX_WORKERS}")
+    workers = int(workers)
     _check_name(task, "task")
     demo_seed(seed, 0)  # validates the seed
+    if seed >= 2**63:
+        raise LapsimError(f"--seed {seed!r}: must be below 2**63")
     max_attempts = 2 * n + 10 if max_attempts is None else int(max_attempts)
     if max_attempts < n:
         raise LapsimError(f"max_attempts {max_attempts} is below the {n} demonstrations asked for")
@@ -165,16 +171,92 @@ def record_set(producer: Producer, n: int, out_dir: str | os.PathLike, *, task: 
         if held > n:
             raise LapsimError(f"{out}: already holds {held} demonstrations, more than the {n} asked for; "
                               f"record into another folder (nothing was changed)")
-    elif out.exists():
+    elif out.exists() and out.is_dir():
         strays = [p.name for p in out.iterdir() if not _is_our_temp(p.name, task)]
         if strays:
             raise LapsimError(f"{out}: folder is not empty and holds no {MANIFEST_NAME} "
                               f"({', '.join(sorted(strays)[:3])}...); refusing to write a set into it")
+    created = False
+    if out.exists():
+        if not os.access(out, os.W_OK | os.X_OK):
+            raise LapsimError(f"{out}: the output folder is not writable (nothing was changed)")
     else:
         parent = out.parent if str(out.parent) else Path(".")
         if not parent.is_dir():
             raise LapsimError(f"{out}: the folder {parent} does not exist")
-        out.mkdir()
+        if not os.access(parent, os.W_OK | os.X_OK):
+            raise LapsimError(f"{out}: the folder {parent} is not writable; cannot create the output folder")
+        try:
+            out.mkdir()
+        except OSError as exc:
+            raise LapsimError(f"{out}: cannot create the output folder ({exc.strerror or exc})") from None
+        created = True
+    try:
+        return _record_into(out, created, locals_for_record(locals()))
+    except BaseException:
+        if created:
+            _remove_if_unused(out, task)
+        raise
+
+
+def locals_for_record(scope: dict) -> dict:
+    return {k: scope[k] for k in (
+        "t0", "producer", "n", "task", "robot", "rate", "arms", "joint_names", "joint_units", "subtasks",
+        "automatable", "seed", "workers", "keep_failed", "progress", "precision", "max_attempts", "mp_context",
+        "ident", "rec_id", "files", "excluded", "next_index")}
+
+
+def _remove_if_unused(out: Path, task: str) -> None:
+    """A folder this call created and left without a single demonstration: removed, with its manifest."""
+    try:
+        names = [p.name for p in out.iterdir()]
+        if any(nm.endswith(".npz") and not _is_our_temp(nm, task) for nm in names):
+            return
+        for nm in names:
+            if nm == MANIFEST_NAME or _is_our_temp(nm, task):
+                (out / nm).unlink()
+        out.rmdir()
+    except OSError:
+        pass
+
+
+def _worker_init(parent: int) -> None:
+    """In a worker process: Ctrl-C is the parent's to handle, and a worker whose parent died exits quietly
+    (no BrokenPipeError traceback) instead of writing results nobody reads."""
+    import signal
+    import threading
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+    def watch():
+        while True:
+            if os.getppid() != parent:
+                os._exit(0)
+            time.sleep(0.5)
+
+    threading.Thread(target=watch, daemon=True).start()
+
+
+def _worker_count(workers: int, tasks: int) -> int:
+    n = max(1, min(int(workers), int(tasks)))
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        cores = os.cpu_count() or 1
+    if n > cores:
+        import sys
+
+        print(f"lapsim record: warning: {n} worker processes on {cores} CPU core(s); they will share the cores",
+              file=sys.stderr)
+    return n
+
+
+def _record_into(out: Path, created: bool, v: dict) -> RecordSummary:
+    (t0, producer, n, task, robot, rate, arms, joint_names, joint_units, subtasks, automatable, seed, workers,
+     keep_failed, progress, precision, max_attempts, mp_context, ident, rec_id, files, excluded, next_index) = (
+        v[k] for k in ("t0", "producer", "n", "task", "robot", "rate", "arms", "joint_names", "joint_units",
+                       "subtasks", "automatable", "seed", "workers", "keep_failed", "progress", "precision",
+                       "max_attempts", "mp_context", "ident", "rec_id", "files", "excluded", "next_index"))
     for p in out.iterdir():  # temporary files of a run that was killed mid-write
         if _is_our_temp(p.name, task):
             p.unlink()
@@ -245,10 +327,13 @@ def record_set(producer: Producer, n: int, out_dir: str | os.PathLike, *, task: 
     from tqdm import tqdm
 
     indices = range(next_index, max_attempts)
-    todo = [i for i in indices if i not in reusable]
+    todo = (i for i in indices if i not in reusable)  # streamed: nothing allocated in proportion to n
     pool = None
     if workers > 1 and n_success < n:  # started before the progress bar's thread exists
-        pool = multiprocessing.get_context(mp_context).Pool(processes=workers)
+        workers = _worker_count(workers, n - n_success)
+    if workers > 1 and n_success < n:
+        pool = multiprocessing.get_context(mp_context).Pool(processes=workers, initializer=_worker_init,
+                                                            initargs=(os.getpid(),))
     bar = tqdm(total=n, initial=n_success, desc=f"record {task}", unit="demo", disable=not progress, leave=True)
     try:
         if pool is not None:

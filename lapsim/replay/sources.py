@@ -29,6 +29,7 @@ def load_models(paths: Iterable[str | Path]) -> list[LoadedModel]:
     """Read model files (GMR, key points, curve averages) with :func:`lapsim.learn.load`. Another schema
     version, another kind, a damaged file: a LapsimError naming the file and the field."""
     from lapsim.learn import load
+    from lapsim.learn._persist import check_model_robot
 
     out = []
     for p in paths:
@@ -36,6 +37,7 @@ def load_models(paths: Iterable[str | Path]) -> list[LoadedModel]:
         if not p.is_file():
             raise LapsimError(f"{p}: no such model file")
         model = load(p)
+        check_model_robot(model, p, known_robots())
         kind = type(model).model_kind
         if kind not in _TRAJECTORY_KINDS:
             raise LapsimError(f"{p}: field 'kind' is {kind!r}; replay plays trajectory models "
@@ -44,6 +46,13 @@ def load_models(paths: Iterable[str | Path]) -> list[LoadedModel]:
     if not out:
         raise LapsimError("replay: no model file given")
     return out
+
+
+def known_robots() -> dict:
+    """name -> (arms, joints) of every robot lapsim simulates (what a model's joint names must name)."""
+    from lapsim.sim.robots import ROBOTS
+
+    return {name: (r.arms, r.joints) for name, r in ROBOTS.items()}
 
 
 def unwrap(item) -> tuple[Any, dict | None, str]:

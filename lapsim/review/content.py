@@ -426,8 +426,12 @@ def log_model(rec, path: str | Path, ds=None, scene=None, n_demos: int | None = 
     ``n_demos``) and to run a recognizer on (all of it); ``scene``: a loaded Scene (default: inferred)."""
     from lapsim.learn import load
 
+    from lapsim.learn._persist import check_model_robot
+    from lapsim.sim.robots import ROBOTS
+
     path = Path(path)
     model = load(path)
+    check_model_robot(model, path, {name: (r.arms, r.joints) for name, r in ROBOTS.items()})
     kind = model.model_kind
     layout = Layout(arms=list(ds.arms) if ds is not None else [], title=f"{kind} model {path.name}")
     if kind == "gmr":
