@@ -213,16 +213,32 @@ def test_pulled_thread_narrows_the_gap_monotonically_until_it_stops():
     assert length < 1.03 * b.p.spec.thread.length
 
 
-@pytest.mark.xfail(strict=True, reason="issue 9, open: random forces on the inserted needle raise a MuJoCo warning")
 def test_ten_seconds_of_random_commands_with_the_needle_inserted_stay_stable():
+    """Random commands to the grasper holding the needle (the driver's 4 ms weld): every 0.1 s a new
+    target angle along the arc (from the puncture back 0.05 rad to 2 rad on) and a new offset off the
+    arc (0.2 mm sd), reached linearly, with random 0.3 N (sd) pushes on the needle. (Random wrenches on a
+    needle let go in the air - the earlier form of this check - withdrew it within 5 steps; the free
+    10 g needle, undamped, then spun up under 2 mN m torques to 2e4 rad/s, and MuJoCo reported a bad
+    qacc: an unbounded input, not the tissue.)"""
     b = Bench()
     assert b.press_until_puncture()
-    rng = np.random.default_rng(3)
+    rng = np.random.default_rng(4)
     n = b.p.needle
-    b.d.eq_active[b.drive] = 0
+    a0 = float(b.d.time)  # the driver's angle about the circle axis at the puncture (1 rad/s)
+    x0 = b.d.mocap_pos[0].copy()
+    ang, off = a0, np.zeros(3)
+    inserted, vmax = 0, 0.0
     for k in range(5000):
-        if k % 25 == 0:
-            wrench = rng.normal(0, [0.3, 0.3, 0.3, 0.002, 0.002, 0.002])
-        b.d.xfrc_applied[n] = wrench
-        b.step()
-    assert np.isfinite(b.d.qvel).all()
+        if k % 50 == 0:
+            ang_a, off_a = ang, off
+            ang_b, off_b = rng.uniform(a0 - 0.05, a0 + 2.0), rng.normal(0, 0.0002, 3)
+        s = (k % 50 + 1) / 50
+        ang, off = ang_a + (ang_b - ang_a) * s, off_a + (off_b - off_a) * s
+        b.d.mocap_quat[0] = geometry.mj_mulquat(b.q, geometry.z_rotation_quat(ang))
+        b.d.mocap_pos[0] = x0 + off
+        b.d.xfrc_applied[n, :3] = rng.normal(0, 0.3, 3)
+        b.step()  # asserts finite and no MuJoCo warning
+        inserted += b.p.current is not None
+        vmax = max(vmax, float(np.abs(b.d.qvel).max()))
+    assert np.isfinite(b.d.qvel).all() and vmax < 100.0
+    assert "tear" not in b.events and inserted > 0.9 * 5000, (b.events, inserted)

@@ -23,6 +23,12 @@ Inserted needle: a hinge about its own circle's axis
     spans the incision, held by both halves). Since equalities cannot be added at run time, the pool
     is 4 connects per stitch.
 
+Tissue friction along the arc
+    While inserted the tissue grips the wire: a dry friction of ``tissue_friction`` (0.25 N along the arc,
+    within the 0.1-0.5 N of needle-tissue friction in soft tissue) as MuJoCo's ``frictionloss`` on the
+    needle's free-joint dof about its circle axis (0.25 N x 11 mm = 2.75 mN m), switched on with the hinge
+    and off when it is released. It is implicit (solved with the constraints), so it cannot destabilise.
+
 Tear
     The constraint force (``efc_force`` of the active connects) is measured every step: past
     ``tear_force`` (3 N resultant) or a twist of the needle's plane past ``tear_torque`` (0.01 N m) the
@@ -65,6 +71,7 @@ ANGLE_TOLERANCE = math.radians(60.0)
 TEAR_FORCE = 3.0  # N
 TEAR_TORQUE = 0.01  # N m
 AXIS_OFFSET = 0.005  # m
+TISSUE_FRICTION = 0.25  # N along the arc while inserted (a frictionloss of 0.25 N x r about the hinge)
 WITHDRAW_MARGIN = 0.001  # m of arc: withdrawn when the entry hole is this far ahead of the tip
 _EQ = mujoco.mjtConstraint.mjCNSTR_EQUALITY
 _TLIM = mujoco.mjtConstraint.mjCNSTR_LIMIT_TENDON
@@ -93,6 +100,7 @@ class SutureSpec:
     tear_force: float = TEAR_FORCE
     tear_torque: float = TEAR_TORQUE
     axis_offset: float = AXIS_OFFSET
+    tissue_friction: float = TISSUE_FRICTION
 
     def bind(self, model: mujoco.MjModel) -> "SutureProxy":
         return SutureProxy(self, model)
@@ -153,7 +161,12 @@ class SutureProxy:
         self.gap_qadr = [tuple(int(model.jnt_qposadr[_id(model, mujoco.mjtObj.mjOBJ_JOINT, j)]) for j in pair)
                          for pair in pad.gap_joints]
         self.half = np.array(pad.tile_half)
-        self._saved = {k: getattr(model, k).copy() for k in ("eq_data", "site_pos", "tendon_limited",
+        # the needle's free joint turns about its own z (circle) axis through its last dof (free joints'
+        # angular velocities are in the body frame): the tissue's friction along the arc acts there
+        self.turn_dof = int(model.jnt_dofadr[model.body_jntadr[self.needle]]) + 5
+        if model.body_jntnum[self.needle] != 1 or model.jnt_type[model.body_jntadr[self.needle]] != mujoco.mjtJoint.mjJNT_FREE:
+            raise LapsimError(f"suture proxy: the needle {spec.needle_body!r} must have exactly one free joint")
+        self._saved = {k: getattr(model, k).copy() for k in ("eq_data", "site_pos", "tendon_limited", "dof_frictionloss",
                                                               "tendon_rgba", "geom_contype")}
         self._marks = model.site_pos[self.holes].copy()  # the marks, in the tiles' frames
 
@@ -228,8 +241,11 @@ class SutureProxy:
             model.eq_data[eq, 3:6] = local
             data.eq_active[eq] = 1
         self.active_tiles.append(k)
+        # the tissue's grip on the wire: a dry friction along the arc (implicit: MuJoCo's frictionloss)
+        model.dof_frictionloss[self.turn_dof] = self.spec.tissue_friction * self.spec.needle_radius
 
-    def _release(self, data) -> None:
+    def _release(self, model, data) -> None:
+        model.dof_frictionloss[self.turn_dof] = self._saved["dof_frictionloss"][self.turn_dof]
         for k in self.active_tiles:
             data.eq_active[list(self.hinge[k])] = 0
         self.active_tiles = []
@@ -349,7 +365,7 @@ class SutureProxy:
         if f > self.spec.tear_force or tau > self.spec.tear_torque:
             st.state = "torn"
             st.events.append(f"tear: {f:.2f} N, {tau:.4f} N m")
-            self._release(data)
+            self._release(model, data)
             ev.append(Event(t, "tear", "", f"{i}:{f:.2f}N:{tau:.4f}Nm"))
             return
         xt = self.exit_tiles[i]
@@ -369,14 +385,14 @@ class SutureProxy:
         phi_e = self._needle_angle(data, entry_w)
         if phi_e > self.spec.needle_arc + WITHDRAW_MARGIN / self.spec.needle_radius and st.exit is None:
             st.state, st.entry, st.entry_error = "open", None, None
-            self._release(data)
+            self._release(model, data)
             ev.append(Event(t, "needle_withdrawn", "", str(i)))
             return
         if st.exit is not None:
             exit_w = data.xpos[xt] + data.xmat[xt].reshape(3, 3) @ st.exit
             if self._needle_angle(data, exit_w) < 0.0:  # the tail has passed the exit: the needle is out
                 st.state = "done"
-                self._release(data)
+                self._release(model, data)
                 if self.stage == 2 * i:
                     st.threaded = True
                     self._set_stage(model, 2 * i + 2)
