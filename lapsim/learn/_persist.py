@@ -151,6 +151,15 @@ def _check_content(model) -> None:
         if float(model.t_[-1] - model.t_[0]) > MAX_MODEL_SECONDS or abs(float(model.t_[0])) > MAX_MODEL_SECONDS:
             raise LapsimError(f"field 't' spans {float(model.t_[0]):g}..{float(model.t_[-1]):g} s; a model's "
                               f"trajectory lies within {MAX_MODEL_SECONDS:g} s")
+        _positive_number("h0", model.h0_, none=True)
+        for name, v in (("n_modes", model.n_modes_), ("n_iter", model.n_iter_),
+                        ("reference_index", model.reference_index_)):
+            if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 0):
+                raise LapsimError(f"field {name!r} must be a non-negative integer, got {v!r}")
+        if model.converged_ is not None and not isinstance(model.converged_, bool):
+            raise LapsimError(f"field 'converged' must be true or false, got {model.converged_!r}")
+        if not isinstance(model.dropped_, list):
+            raise LapsimError(f"field 'dropped' must be a list, got {model.dropped_!r}")
         _names("dim_names", model.dim_names_, D)
         _names("dim_units", model.dim_units_, D)
     elif kind == "curve_average":

@@ -136,7 +136,7 @@ class _Mapping:
             self.arms[arm] = self._arm(arm, spec)
 
     def _unit(self, value, table, field):
-        if value not in table:
+        if not isinstance(value, str) or value not in table:
             raise LapsimError(f"{self.path}: field {field!r} is {value!r}; use one of {', '.join(table)}")
         return value
 
@@ -196,6 +196,8 @@ class _Mapping:
                 raise LapsimError(f"{w}: field '{f}.joints[{i}]' must be {{\"name\": ..., \"column\": ..., "
                                   f"\"unit\": \"rad\"|\"deg\"|\"m\"|\"mm\"|\"cm\"}}")
             unit = j.get("unit", "rad")
+            if not isinstance(unit, str):
+                raise LapsimError(f"{w}: field '{f}.joints[{i}].unit' must be a unit name, got {unit!r}")
             if unit in _ANGLE:
                 si, scale = "rad", _ANGLE[unit]
             elif unit in _LENGTH:
@@ -611,7 +613,10 @@ def import_csv(csv_path: str | os.PathLike | Sequence[str | os.PathLike], mappin
     filled fields); ``None`` is silent. Returns the set as loaded back from disk."""
     say = say or (lambda _line: None)
     paths = expand_inputs([csv_path] if isinstance(csv_path, (str, os.PathLike)) else list(csv_path))
-    mapping = _Mapping(Path(mapping_path), rate_override=rate)
+    try:
+        mapping = _Mapping(Path(mapping_path), rate_override=rate)
+    except (TypeError, ValueError, AttributeError, KeyError) as exc:  # a field of a type no check foresaw
+        raise LapsimError(f"{mapping_path}: a field has a value of the wrong type ({exc})") from None
     out = Path(out_dir)
     if out.exists():
         if not out.is_dir():
