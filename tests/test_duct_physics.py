@@ -273,3 +273,83 @@ def test_a_squeezing_clip_keeps_its_place_along_the_duct_when_the_duct_is_moved(
     assert np.linalg.norm(rig.d.xpos[clip] - c0) > 0.002  # the duct moved, and the clip with it ...
     assert np.abs(s - s0).max() < 5e-4 and dist.max() < 5e-4  # ... the clip stayed put on it, within 0.5 mm
     assert rig.kinds() == ["grasp", "clip"] and rig.warnings() == 0
+
+
+@pytest.mark.parametrize("builder", [build_tissue_division, build_clip_deployment])
+@pytest.mark.parametrize("seed", [0, 6])
+def test_bending_stays_stable_on_short_jittered_ducts_under_random_controls(builder, seed):
+    """Jitter shortens the clip scene's links to 2.6 mm, where the curvature springs (16 EI / l^3) would
+    outrun the 2 ms step without the extra armature of tissue.bending_armature."""
+    rig = Rig(builder(seed=seed, duct_bending=tissue.DUCT_BENDING))
+    rng = np.random.default_rng(seed)
+    lo, hi = rig.m.actuator_ctrlrange.T
+
+    def shake(t):
+        if round(t / DT) % 25 == 0:
+            rig.d.ctrl[:] = rng.uniform(lo, hi)
+
+    rig.run(1.0, each=shake)
+    assert rig.warnings() == 0 and np.isfinite(rig.d.qpos).all()
+
+
+# ------------------------------------------------------------------------------- misplaced clips
+def _artery_mid(rig):
+    artery = rig.ss.tissue["artery"].bind(rig.m)
+
+    def point():
+        p = artery.points(rig.d)
+        return 0.5 * (p[len(p) // 2 - 1] + p[len(p) // 2])
+
+    p = artery.points(rig.d)
+    k = len(p) // 2 - 1
+    return artery, point, (p[k + 1] - p[k]) / np.linalg.norm(p[k + 1] - p[k])
+
+
+def test_a_clip_closed_across_the_artery_is_reported_and_stays_on_the_artery():
+    from types import SimpleNamespace
+
+    from lapsim.tasks.clip_deployment import ClipDeployment, clip_errors
+
+    rig = Rig(build_clip_deployment(artery=True))
+    artery, point, direction = _artery_mid(rig)
+    # the artery is a physical vessel: it collides (contype 2) and has the documented radius
+    geom = rig.m.geom(f"{rig.ss.tissue['artery'].vertex_bodies[0]}_geom")
+    assert geom.size[0] == pytest.approx(0.0009) and geom.contype == tissue.TISSUE_CONTYPE
+    rig.straddle("right", point, direction)
+    assert rig.kinds() == ["clip_error"]
+    fields = dict(kv.split("=") for kv in rig.events[0].detail.split())
+    assert fields["reason"] == "artery" and fields["artery"] == "artery"
+    clip = rig.m.body(fields["clip"]).id
+    rig.set("right", handle=0.9)
+    rig.go("right", rig.site("right/grasp") + [0.015, -0.01, 0.02], handle=0.9)
+    rig.run(0.5)
+    p = artery.points(rig.d)
+    to_axis = min(np.linalg.norm(np.cross(rig.d.xpos[clip] - p[i], p[i + 1] - p[i])) / np.linalg.norm(p[i + 1] - p[i])
+                  for i in range(len(p) - 1))
+    assert to_axis < 5e-4  # on the artery, not carried off by the applier
+    assert rig.kinds() == ["clip_error"] and rig.warnings() == 0
+    scene = SimpleNamespace(events=rig.events)  # the task reads its errors from the events alone
+    assert clip_errors(scene) == [rig.events[0].detail] and not ClipDeployment().success(scene)
+
+
+@pytest.mark.parametrize("artery", [False, True])
+def test_a_clip_closed_off_the_duct_is_reported_only_when_errors_are_tracked(artery):
+    rig = Rig(build_clip_deployment(artery=artery))
+    away = rig.world(rig.ss.tissue["clip_point"]) + [0.0, -0.015, 0.012]  # 2 cm from duct and artery
+    rig.go("right", away, handle=0.9)
+    rig.run(0.5)
+    rig.set("right", handle=0.0)
+    rig.run(0.3)
+    if not artery:  # the default scene: a closure on nothing does nothing (the recorded sets' behaviour)
+        assert rig.kinds() == []
+        return
+    assert rig.kinds() == ["clip_error"]
+    fields = dict(kv.split("=") for kv in rig.events[0].detail.split())
+    assert fields["reason"] == "off_duct" and float(fields["dist"]) > 0.006
+    clip = rig.m.body(fields["clip"]).id
+    where = rig.d.xpos[clip].copy()
+    rig.set("right", handle=0.9)
+    rig.go("right", away + [0.01, -0.01, 0.02], handle=0.9)
+    rig.run(0.5)
+    assert np.linalg.norm(rig.d.xpos[clip] - where) < 2e-4  # spent, left where it closed
+    assert rig.px[1].loaded == 1 and rig.warnings() == 0

@@ -31,6 +31,8 @@ Events (``lapsim.sim.scenespec.Event``; ``detail`` is ``key=value`` pairs separa
 - ``cut``: ``duct=<name> link=<k> s=<0..1 from end a> d=<metres from end a>``
 - ``clip``: ``duct=<name> clip=<body name> link=<k> s=<0..1 from end a> d=<metres from end a>``
   (end ``a`` of the scene ducts is the gallbladder end)
+- ``clip_error`` (only with an ``artery`` or ``report_errors``): ``reason=artery clip=<body> artery=<name>
+  link=<k> s=<0..1>`` or ``reason=off_duct clip=<body> duct=<name> dist=<metres to the duct axis>``
 """
 
 from __future__ import annotations
@@ -335,6 +337,10 @@ class ClipSpec:
     open_above: float
     radius: float
     squeeze: float | None = None
+    artery: DuctHandles | None = None
+    artery_welds: tuple[tuple[str, ...], ...] = ()  # [clip][artery vertex]
+    loose_welds: tuple[str, ...] = ()  # [clip]: a clip closed on nothing stays where it closed
+    report_errors: bool = False
 
     def bind(self, model: mujoco.MjModel) -> "ClipProxy":
         return ClipProxy(self, model)
@@ -343,7 +349,8 @@ class ClipSpec:
 def add_clip(spec: mujoco.MjSpec, arm: str, duct: DuctHandles, *, n_clips: int = 1, jaw_joint: str | None = None,
              holder_body: str | None = None, grasp_site: str | None = None, close_below: float = 0.15,
              open_above: float = 0.4, radius: float = 0.006, clip_size=(0.0045, 0.0012, 0.0008),
-             clip_mass: float = 0.0005, rgba=(0.75, 0.75, 0.8, 1.0), squeeze: float | None = None) -> ClipSpec:
+             clip_mass: float = 0.0005, rgba=(0.75, 0.75, 0.8, 1.0), squeeze: float | None = None,
+             artery: DuctHandles | None = None, report_errors: bool = False) -> ClipSpec:
     """Declare a clip applier's magazine of ``n_clips`` clips.
 
     Each clip ``{arm}/clip{c}`` is a small free body (visual only, no contacts) carried between the
@@ -359,13 +366,20 @@ def add_clip(spec: mujoco.MjSpec, arm: str, duct: DuctHandles, *, n_clips: int =
     drawn that thin, and the clip's legs close to the squeezed thickness (their inner faces
     ``2 squeeze r`` apart). The sphere makes the squeeze isotropic: the collision cross-section at the
     clip is a circle of the flattened duct's half-thickness.
+
+    ``artery`` (a vessel built with :func:`lapsim.sim.tissue.add_duct`, None: none) and ``report_errors``
+    (default False) make misplaced clips physical and reported: a closure with the artery within
+    ``radius`` and nearer than the duct puts the clip on the artery (welded to its nearest vertex) and
+    emits ``clip_error`` with ``reason=artery``; with ``report_errors``, a closure with neither in reach
+    spends the clip where it closed (welded to the world: it stays in the surrounding fat) and emits
+    ``clip_error`` with ``reason=off_duct`` and the distance to the duct.
     """
     if squeeze is not None and not 0.0 < float(squeeze) <= 1.0:
         raise LapsimError(f"clip proxy {arm!r}: squeeze must be in (0, 1], got {squeeze}")
     if n_clips < 1:
         raise LapsimError(f"clip proxy {arm!r}: n_clips must be >= 1, got {n_clips}")
     jaw = JawNames.of(arm, jaw_joint, holder_body, grasp_site)
-    clips, carry, attach = [], [], []
+    clips, carry, attach, artery_welds, loose = [], [], [], [], []
     for c in range(n_clips):
         cname = f"{arm}/clip{c}"
         body = spec.worldbody.add_body(name=cname, pos=[0.0, 0.0, -1.0 - 0.01 * c])
@@ -395,8 +409,23 @@ def add_clip(spec: mujoco.MjSpec, arm: str, duct: DuctHandles, *, n_clips: int =
         clips.append(cname)
         carry.append(f"{cname}/carry")
         attach.append(tuple(per_vertex))
+        if artery is not None:
+            row = []
+            for v in artery.vertex_bodies:
+                wname = f"{cname}/on:{v}"
+                spec.add_equality(name=wname, type=mujoco.mjtEq.mjEQ_WELD, name1=v, name2=cname,
+                                  objtype=mujoco.mjtObj.mjOBJ_BODY, active=False, solref=list(GRASP_SOLREF),
+                                  solimp=list(GRASP_SOLIMP))
+                row.append(wname)
+            artery_welds.append(tuple(row))
+        if report_errors:
+            spec.add_equality(name=f"{cname}/loose", type=mujoco.mjtEq.mjEQ_WELD, name1="world", name2=cname,
+                              objtype=mujoco.mjtObj.mjOBJ_BODY, active=False, solref=list(GRASP_SOLREF),
+                              solimp=list(GRASP_SOLIMP))
+            loose.append(f"{cname}/loose")
     return ClipSpec(jaw, duct, tuple(clips), tuple(carry), tuple(attach), float(close_below), float(open_above),
-                    float(radius), None if squeeze is None else float(squeeze))
+                    float(radius), None if squeeze is None else float(squeeze), artery, tuple(artery_welds),
+                    tuple(loose), bool(report_errors))
 
 
 #: Radius left at a closed clip, as a fraction of the duct radius, for ``add_clip(..., squeeze=...)``:
@@ -432,7 +461,13 @@ class ClipProxy:
         self.carry_quat = np.array(model.site_quat[site])
         self.loaded = 0  # index of the clip between the jaws; len(clips) when the magazine is empty
         self.applied: list[tuple[str, int, float, float]] = []
+        self.errors: list[str] = []  # the details of the clip_error events
         self._reload_pending = False
+        self.artery = spec.artery.bind(model) if spec.artery is not None else None
+        self.artery_ids = np.array([[_id(model, mujoco.mjtObj.mjOBJ_EQUALITY, w, who) for w in row]
+                                    for row in spec.artery_welds], dtype=int).reshape(len(spec.clips), -1)
+        self.loose_ids = np.array([_id(model, mujoco.mjtObj.mjOBJ_EQUALITY, w, who) for w in spec.loose_welds],
+                                  dtype=int)
         if spec.squeeze is not None:
             h = spec.duct
             self.vertex_geoms = np.array([_id(model, mujoco.mjtObj.mjOBJ_GEOM, f"{v}_geom", who)
@@ -446,6 +481,8 @@ class ClipProxy:
     def reset(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
         """Every clip back between the jaws (carried), only the first visible."""
         data.eq_active[self.attach_ids.ravel()] = 0
+        data.eq_active[self.artery_ids.ravel()] = 0
+        data.eq_active[self.loose_ids] = 0
         quat = geometry.mj_mat2quat(data.site_xmat[self.jaw.site])
         for c in range(len(self.clip_ids)):
             a = self.qadr[c]
@@ -461,6 +498,7 @@ class ClipProxy:
         mujoco.mj_kinematics(model, data)
         self.loaded = 0
         self.applied = []
+        self.errors = []
         self._reload_pending = False
         self.jaw.reset(data)
 
@@ -476,10 +514,52 @@ class ClipProxy:
             return []
         if self.loaded >= len(self.clip_ids) or self._reload_pending:
             return []
-        link, t, dist = self.duct.nearest_link(data, data.site_xpos[self.jaw.site], intact_only=False)
+        centre = data.site_xpos[self.jaw.site]
+        link, t, dist = self.duct.nearest_link(data, centre, intact_only=False)
+        if self.artery is not None:
+            a_link, a_t, a_dist = self.artery.nearest_link(data, centre, intact_only=False)
+            if a_dist <= self.spec.radius and a_dist < dist:
+                return [self._on_artery(model, data, a_link, a_t)]
         if dist > self.spec.radius:
-            return []
+            return [self._off_duct(model, data, dist)] if self.spec.report_errors else []
         return [self._apply(model, data, link, t)]
+
+    def _spend(self) -> str:
+        c = self.loaded
+        self.loaded += 1
+        self._reload_pending = True
+        return self.spec.clips[c]
+
+    def _on_artery(self, model: mujoco.MjModel, data: mujoco.MjData, link: int, t: float) -> Event:
+        """The loaded clip closes on the artery: welded to its nearest vertex, reported as an error."""
+        c = self.loaded
+        points = self.artery.points(data)
+        where = points[link] + t * (points[link + 1] - points[link])
+        vertex = int(np.clip(link - 1 + int(round(t)), 0, len(self.artery.vertex_ids) - 1))
+        self._weld_at(model, data, c, int(self.artery.vertex_ids[vertex]), where, int(self.artery_ids[c, vertex]))
+        h = self.spec.artery
+        arc = h.arc_position(link, t)
+        detail = f"reason=artery clip={self._spend()} artery={h.name} link={link} s={arc / h.length:.4f}"
+        self.errors.append(detail)
+        return Event(float(data.time), "clip_error", self.arm, detail)
+
+    def _off_duct(self, model: mujoco.MjModel, data: mujoco.MjData, dist: float) -> Event:
+        """The loaded clip closes on nothing: it stays where it closed (welded to the world), reported."""
+        c = self.loaded
+        self._weld_at(model, data, c, 0, np.array(data.site_xpos[self.jaw.site]), int(self.loose_ids[c]))
+        detail = f"reason=off_duct clip={self._spend()} duct={self.spec.duct.name} dist={dist:.5f}"
+        self.errors.append(detail)
+        return Event(float(data.time), "clip_error", self.arm, detail)
+
+    def _weld_at(self, model: mujoco.MjModel, data: mujoco.MjData, c: int, body: int, where, eq: int) -> None:
+        """Put clip ``c`` at ``where`` (keeping its orientation) and weld it to ``body`` there."""
+        a = self.qadr[c]
+        data.qpos[a:a + 3] = where
+        data.qvel[self.dadr[c]:self.dadr[c] + 6] = 0.0
+        pos = geometry.frame_points(data.xpos[body], data.xmat[body].reshape(3, 3), where)
+        quat = geometry.mj_mulquat(geometry.mj_negquat(data.xquat[body]), data.qpos[a + 3:a + 7])
+        data.eq_active[self.carry_ids[c]] = 0
+        switch_on_weld(model, data, eq, pos, quat, 1.0)
 
     def _apply(self, model: mujoco.MjModel, data: mujoco.MjData, link: int, t: float) -> Event:
         c = self.loaded

@@ -58,7 +58,8 @@ TISSUE_CONAFFINITY = 1
 #: vascular wall at low strain, 0.5-3 MPa) EI = 1.8e-5 N m^2. The value used is 1.0e-5 N m^2, a
 #: little below, because the springs are explicit: with 4 mm links and vertex inertia 5.7 g per slide
 #: (mass + armature) the stiffest curvature mode (16 EI / l^3) stays below the 2 ms step's stability
-#: limit (omega dt < 2) at EI < 2.3e-5 N m^2 (tests/test_duct_physics.py measures the recovery).
+#: limit (omega dt < 2) at EI < 2.3e-5 N m^2 (measured: 2.7e-5 diverges); shorter links get more
+#: armature (:func:`bending_armature`). tests/test_duct_physics.py measures the recovery.
 DUCT_BENDING = 1.0e-5
 #: Damping of each curvature spring, N s/m: it removes the ring of the bent duct's recoil within a
 #: few tenths of a second (measured in tests/test_duct_physics.py); integrated implicitly.
@@ -330,10 +331,13 @@ def add_duct(spec: mujoco.MjSpec, name: str, start, end, *, anchor_a: str = "wor
         body.add_site(name=site_name, pos=list(geometry.frame_points(bpos, brot, p)), size=[radius * 0.5, 0, 0], group=5)
         anchor_sites.append(site_name)
     vmass = mass / n_vertices
+    armature = armature_ratio * vmass
+    if bending is not None:
+        armature = max(armature, bending_armature(spec, pts, float(bending)) - vmass)
     vertex_names = []
     for k in range(n_vertices):
         vname = f"{name}/v{k}"
-        _add_vertex_body(spec, vname, pts[k + 1], vmass, damping, armature_ratio * vmass, radius, rgba, collide)
+        _add_vertex_body(spec, vname, pts[k + 1], vmass, damping, armature, radius, rgba, collide)
         vertex_names.append(vname)
     site_names = [anchor_sites[0]] + [f"{v}_site" for v in vertex_names] + [anchor_sites[1]]
     tendons, equalities, rest = [], [], []
@@ -379,6 +383,23 @@ def add_duct(spec: mujoco.MjSpec, name: str, start, end, *, anchor_a: str = "wor
                        link_equalities=tuple(equalities), rest_lengths=tuple(rest), radius=float(radius),
                        bend_points=tuple(bend_points), bend_tendons=tuple(bend_tendons),
                        bending=0.0 if bending is None else bending)
+
+
+#: The stiffest curvature mode of a chain whose springs are explicit is kept at omega * dt <= this.
+BEND_OMEGA_DT = 1.5
+
+
+def bending_armature(spec: mujoco.MjSpec, points: np.ndarray, bending: float) -> float:
+    """The inertia per vertex slide (kg, mass plus armature) that keeps the curvature springs of a duct
+    through ``points`` stable under the spec's time step: the stiffest mode of the (1, -2, 1) springs
+    has stiffness 16 EI / l^3 (l the shortest link), so omega dt <= BEND_OMEGA_DT needs
+    m >= 16 EI dt^2 / (l^3 BEND_OMEGA_DT^2). Armature is inertia without weight: the static bending
+    stiffness and the sag stay as documented, only the duct's fastest wobble is slowed. For the 4 mm
+    links of the tissue-division duct this is below its own 5.7 g; the clip scene's shorter duct
+    (2.6-3.2 mm links) needs up to 17 g."""
+    l_min = float(np.linalg.norm(np.diff(np.asarray(points), axis=0), axis=1).min())
+    dt = float(spec.option.timestep)
+    return 16.0 * bending * dt * dt / (l_min ** 3 * BEND_OMEGA_DT ** 2)
 
 
 def _translation_joints(spec: mujoco.MjSpec, body_name: str):

@@ -25,7 +25,7 @@ from lapsim.sim.scene import Scene
 from lapsim.tasks.base import Command, Subtask, Task
 from lapsim.tasks.motion import OracleFailure, Script
 from lapsim.tasks.tissue_division import (Instrument, across, arc_of_point, close_in, duct_points, find_proxy, move,
-                                          point_at_arc, wrap_near)
+                                          point_at_arc, release_and_withdraw, wrap_near)
 
 
 def clip_positions(scene: Scene) -> list[tuple[str, float, float, bool]]:
@@ -49,6 +49,12 @@ def clip_positions(scene: Scene) -> list[tuple[str, float, float, bool]]:
 
 #: how far beyond the duct's surface a clip may be and still count as on the duct (m)
 ON_DUCT = 0.002
+
+
+def clip_errors(scene: Scene) -> list[str]:
+    """The task errors of the performance: one entry per ``clip_error`` event (a clip closed on the
+    artery or on nothing; only scenes built with ``artery=True`` report them), its detail string."""
+    return [e.detail for e in scene.events if e.kind == "clip_error"]
 
 
 class ClipDeployment(Task):
@@ -76,10 +82,15 @@ class ClipDeployment(Task):
     grasper_open = 0.8   # rad
     applier_open = 0.7   # rad
     lift = 0.008         # how far the grasper draws the gallbladder up and toward the operator (m)
+    #: end as a real demonstration does: the grasper lets go of the gallbladder and both instruments
+    #: withdraw toward their trocars (tissue_division.release_and_withdraw). Off in the recorded sets.
+    end_release = False
 
     def success(self, scene: Scene) -> bool:
         """A clip attached to the duct (on its axis, within 2 mm of its surface) inside the marked
-        clip zone."""
+        clip zone, and no clip on the artery or off the duct (:func:`clip_errors`)."""
+        if clip_errors(scene):
+            return False
         lo, hi = scene.spec.tissue["clip_zone"]
         near = scene.spec.tissue["duct"].radius + ON_DUCT
         return any(attached and dist <= near and lo <= s <= hi for _, s, dist, attached in clip_positions(scene))
@@ -216,4 +227,6 @@ class ClipDeployment(Task):
         p_l = s.commanded_tip("left") + swing * np.array([-0.004, -0.006, 0.006])
         yield from move(s, {"right": (p_r,), "left": (p_l,)}, T["retract"], RETRACT,
                         detour={"right": np.array([0.008, 0.0, 0.008])}, jaws={"right": (0.0, 0.5, 1.0)})
+        if self.end_release:
+            yield from release_and_withdraw(s, (left, right), RETRACT, "left", self.grasper_open)
         yield from s.hold(op.duration(T["rest"]), RETRACT)

@@ -203,6 +203,28 @@ def grasp_intervals(events, arm: str = "left", end_time: float = np.inf) -> list
     return out
 
 
+#: how far each instrument's tip withdraws toward its trocar at the end of a task whose oracle ends
+#: as a real demonstration does (``end_release``), m: out of the operative field (the tissue lies
+#: 2-5 cm in front of the tips), still inside the box (the tips are 14 cm from the trocars at rest)
+WITHDRAW = 0.04
+#: nominal durations (s) of the end: opening the grasper to let go, and the withdrawal
+END_NOMINAL_S = {"release": 0.8, "withdraw": 3.0}
+
+
+def release_and_withdraw(script: Script, instruments, label: int, release_arm: str = "left",
+                         jaw_open: float = 0.8, withdraw: float = WITHDRAW) -> Iterator[Command]:
+    """The end of a real demonstration: the ``release_arm`` grasper opens (its grasp proxy lets go),
+    then every instrument's tip draws back ``withdraw`` m along its shaft toward its trocar (the fulcrum),
+    the open grasper closing on the way (an instrument leaves through the trocar with its jaws shut)."""
+    yield from script.jaw({release_arm: jaw_open}, script.op.duration(END_NOMINAL_S["release"]), label)
+    yield from script.hold(0.25, label)
+    goals = {}
+    for inst in instruments:
+        tip = script.commanded_tip(inst.arm)
+        goals[inst.arm] = (tip - withdraw * inst.shaft(tip),)
+    yield from move(script, goals, END_NOMINAL_S["withdraw"], label, jaws={release_arm: (0.0, 0.6, 1.0)})
+
+
 # --------------------------------------------------------------------------------------------------
 # the task
 
@@ -252,6 +274,10 @@ class TissueDivision(Task):
     grasper_open = 0.8    # rad
     scissors_open = 0.75  # rad
     scissors_half = 0.3   # rad: the partial close before the cut (above the cut proxy's threshold)
+    #: end as a real demonstration does: the grasper lets go of the stump and both instruments withdraw
+    #: toward their trocars (:func:`release_and_withdraw`, in the last subtask). Off: the recorded sets
+    #: end with the grasper still holding the stump.
+    end_release = False
 
     def success(self, scene: Scene) -> bool:
         """The duct divided while the left grasper held it, and its cut ends apart at the end."""
@@ -410,4 +436,6 @@ class TissueDivision(Task):
         p_l = s.commanded_tip("left") + swing * np.array([-0.008, -0.004, 0.010])
         yield from move(s, {"right": (p_r,), "left": (p_l,)}, T["retract"], RETRACT,
                         detour={"right": np.array([0.008, 0.0, 0.008])})
+        if self.end_release:
+            yield from release_and_withdraw(s, (left, right), RETRACT, "left", self.grasper_open)
         yield from s.hold(op.duration(T["rest"]), RETRACT)

@@ -27,7 +27,10 @@ Options of both builders:
 Physics building blocks that are off by default (the recorded demonstrations are made without them):
 ``duct_bending`` (both scenes), ``stump_retraction`` (tissue division: the fraction by which the cut
 stumps recoil, :data:`lapsim.sim.proxies.STUMP_RETRACTION`), ``clip_squeeze`` (clip deployment: the
-radius fraction left at a closed clip, :data:`lapsim.sim.proxies.CLIP_SQUEEZE`).
+radius fraction left at a closed clip, :data:`lapsim.sim.proxies.CLIP_SQUEEZE`) and ``artery`` (clip
+deployment: the cystic artery becomes a physical vessel, a thin duct of :data:`CYSTIC_ARTERY_RADIUS`
+between the gallbladder wall and a fixed point, ``SceneSpec.tissue["artery"]``, and a clip closed on it
+or on nothing is a ``clip_error`` event, see :func:`lapsim.sim.proxies.add_clip`).
 
 ``SceneSpec.tissue`` holds: ``duct`` (:class:`~lapsim.sim.tissue.DuctHandles`, end ``a`` at the
 gallbladder), ``membrane`` (clip scene: :class:`~lapsim.sim.tissue.MembraneHandles`), ``gallbladder`` and
@@ -72,6 +75,10 @@ _MEMBRANE_RGBA = (0.36, 0.5, 0.24, 1.0)  # the gallbladder wall's olive green
 GALLBLADDER_VISUAL_SEMI_AXES = (0.017, 0.017, 0.038)
 #: cystic artery radius (1.8 mm diameter)
 CYSTIC_ARTERY_RADIUS = 0.0009
+#: the physical cystic artery's mass (kg): a 45 mm vessel of 1.8 mm diameter filled with blood is
+#: 0.11 g; 1 g keeps its 8 vertices' inertia (with armature) well-conditioned against the 2 ms step
+_ARTERY_MASS = 0.001
+_ARTERY_RGBA = (0.75, 0.14, 0.11, 1.0)
 #: common bile duct radius (7 mm diameter)
 CBD_RADIUS = 0.0035
 #: material name -> (base colour, mark colour, random mark fraction): MuJoCo's built-in flat texture with
@@ -280,7 +287,7 @@ def build_tissue_division(seed: int | None = None, jitter: float | None = None, 
 def build_clip_deployment(seed: int | None = None, jitter: float | None = None, n_vertices: int = 14,
                           membrane_shape: tuple[int, int] = (5, 5), n_clips: int = 1,
                           clip_zone: tuple[float, float] = (0.35, 0.65), duct_bending: float | None = None,
-                          clip_squeeze: float | None = None) -> SceneSpec:
+                          clip_squeeze: float | None = None, artery: bool = False) -> SceneSpec:
     """``laptrainer_clip_deployment``: gallbladder wall membrane (``membrane_shape`` vertices, pinned to
     the liver along its top and left edges) and the duct from its lower right corner to the base; left
     grasper (grasp proxy on the membrane and duct), right clip applier with ``n_clips`` clips; the duct
@@ -323,9 +330,17 @@ def build_clip_deployment(seed: int | None = None, jitter: float | None = None, 
     for k, tname in enumerate(duct.link_tendons):
         if lo <= 0.5 * (arc[k] + arc[k + 1]) <= hi:
             spec.tendon(tname).rgba = list(_ZONE_RGBA)
+    # the cystic artery: beside the duct, cranial to it (Calot's triangle), from the neck to the base
+    artery_a = neck + v_axis * 0.008 + rot @ np.array([0.0, 0.004, 0.0])
+    artery_b = base_top + rot @ np.array([-0.012, 0.006, 0.01])
+    vessel = None
+    if artery:  # a physical vessel from the gallbladder wall (neck vertex) to a fixed point
+        vessel = tissue.add_duct(spec, "artery", artery_a, artery_b, anchor_a=neck_body, n_vertices=8,
+                                 radius=CYSTIC_ARTERY_RADIUS, mass=_ARTERY_MASS, rgba=_ARTERY_RGBA)
     targets = membrane.free_vertex_bodies + duct.vertex_bodies
     grasp = proxies.add_grasp(spec, "left", targets)
-    clip = proxies.add_clip(spec, "right", duct, n_clips=n_clips, rgba=_CLIP_RGBA, squeeze=clip_squeeze)
+    clip = proxies.add_clip(spec, "right", duct, n_clips=n_clips, rgba=_CLIP_RGBA, squeeze=clip_squeeze,
+                            artery=vessel, report_errors=artery)
     hold_vertex = membrane.vertex_bodies[(membrane.shape[1] // 2) * nu + nu // 2]
     looks = _visual_anatomy(spec)
     # the gallbladder body behind its grasped wall: neck at the duct end, fundus up toward the liver bed
@@ -340,10 +355,8 @@ def build_clip_deployment(seed: int | None = None, jitter: float | None = None, 
     # the edge of the liver's right lobe above
     _look(looks, name="liver_edge", type=mujoco.mjtGeom.mjGEOM_ELLIPSOID, size=[0.075, 0.035, 0.012],
           pos=list(liver_pos + rot @ np.array([0.0, 0.03, 0.006])), quat=_about_x(rot, -0.3), material="liver")
-    # the cystic artery: beside the duct, cranial to it (Calot's triangle), from the neck to the base
-    artery_a = neck + v_axis * 0.008 + rot @ np.array([0.0, 0.004, 0.0])
-    artery_b = base_top + rot @ np.array([-0.012, 0.006, 0.01])
-    _capsule(looks, "cystic_artery", artery_a, artery_b, CYSTIC_ARTERY_RADIUS, "artery")
+    if vessel is None:  # drawn only; the physical one draws itself
+        _capsule(looks, "cystic_artery", artery_a, artery_b, CYSTIC_ARTERY_RADIUS, "artery")
     _add_common_bile_duct(looks, base_top, rot)
     info = {
         "duct": duct, "membrane": membrane, "gallbladder": membrane.name, "liver": "liver", "base": base,
@@ -354,6 +367,8 @@ def build_clip_deployment(seed: int | None = None, jitter: float | None = None, 
         "clip_zone": (lo, hi), "clip_zone_m": (lo * duct.length, hi * duct.length),
         "clips": clip.clips, "seed": seed,
     }
+    if vessel is not None:
+        info["artery"] = vessel
     return SceneSpec(name="laptrainer_clip_deployment", robot="laptrainer", arms=ROBOTS["laptrainer"].arms, spec=spec,
                      proxies=[grasp, clip], description="gallbladder membrane and cystic duct; left grasper "
                      "holds the gallbladder, right clip applier clips the duct in the marked zone", tissue=info)
