@@ -17,7 +17,7 @@ MASS = 0.01  # needle mass of the physical scene
 GAIN = 0.1
 
 
-def _bench(stitch: int = 0):
+def _bench(stitch: int = 0, **limits):
     spec = mujoco.MjSpec()
     spec.option.timestep = 0.002
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
@@ -31,7 +31,7 @@ def _bench(stitch: int = 0):
                               objtype=mujoco.mjtObj.mjOBJ_BODY, solref=[0.004, 1.0])
     drive.data = suture.connect_data()  # anchor at the circle centre, relative pose taken at qpos0
     ps = puncture.add_suture_proxy(spec, pad, th, needle_body=nd.body, tip_site=nd.tip_site,
-                                   needle_radius=nd.radius, needle_arc=nd.arc)
+                                   needle_radius=nd.radius, needle_arc=nd.arc, **limits)
     m = spec.compile()
     d = mujoco.MjData(m)
     mujoco.mj_forward(m, d)
@@ -41,8 +41,8 @@ def _bench(stitch: int = 0):
 
 
 class Bench:
-    def __init__(self, stitch=0):
-        self.m, self.d, self.p, self.pos, self.q, self.pad = _bench(stitch)
+    def __init__(self, stitch=0, **limits):
+        self.m, self.d, self.p, self.pos, self.q, self.pad = _bench(stitch, **limits)
         self.drive = mujoco.mj_name2id(self.m, mujoco.mjtObj.mjOBJ_EQUALITY, "drive")
         self.events = []
         self.warn0 = self.warnings()
@@ -242,3 +242,44 @@ def test_ten_seconds_of_random_commands_with_the_needle_inserted_stay_stable():
         vmax = max(vmax, float(np.abs(b.d.qvel).max()))
     assert np.isfinite(b.d.qvel).all() and vmax < 100.0
     assert "tear" not in b.events and inserted > 0.9 * 5000, (b.events, inserted)
+
+
+def _pull_out(**limits):
+    """Three stitches sewn, the thread cut and its anchor freed; its start is pulled away at 0.05 m/s
+    (hand impedance as in :func:`_pull_end`) while the free end carries 0.05 N away from its last hole.
+    Returns the hand's force (N) at each step and the stage (holes the thread is in)."""
+    b = Bench(**limits)
+    m, d, p = b.m, b.d, b.p
+    p.thread_through(m, d, 3)
+    p.cut(d)
+    p.release_anchor(d)
+    s, e = p.start_bead, p.end_bead
+    adr = m.body_dofadr[s]
+    x0 = d.xpos[s].copy()
+    forces, stages = [], []
+    for i in range(3000):
+        target = x0 + np.array([-0.7, 0.0, 0.7]) * 0.05 * (i + 1) * m.opt.timestep
+        f = 100.0 * (target - d.xpos[s]) - 0.3 * d.qvel[adr:adr + 3]
+        d.xfrc_applied[s, :3] = f - m.body_mass[s] * m.opt.gravity
+        last = d.site_xpos[p.holes[p.stage - 1]] if p.stage else d.xpos[s]
+        u = d.xpos[e] - last
+        d.xfrc_applied[e, :3] = 0.05 * u / (np.linalg.norm(u) + 1e-12) - m.body_mass[e] * m.opt.gravity
+        b.step()
+        forces.append(float(np.linalg.norm(f)))
+        stages.append(p.stage)
+        if p.stage == 0:
+            break
+    return np.array(forces), np.array(stages)
+
+
+def test_friction_at_the_holes_makes_pulling_through_the_stitches_harder():
+    f_fr, st_fr = _pull_out()
+    f_0, st_0 = _pull_out(hole_friction=0.0, hole_grip=0.0)
+    assert st_fr[-1] == 0 and st_0[-1] == 0  # with or without friction, the thread comes out
+    through6_fr = np.median(f_fr[st_fr == 6][100:])  # sliding through all six holes
+    through6_0 = np.median(f_0[st_0 == 6][100:])
+    assert through6_0 == pytest.approx(0.08, abs=0.02)  # the end's 0.05 N load and the beads' drag
+    assert through6_fr > through6_0 + 0.08, (through6_fr, through6_0)  # six holes' friction (~0.12 N)
+    # fewer holes, less friction: the force falls as the thread leaves them one by one
+    med = [np.median(f_fr[st_fr == k]) for k in (6, 4, 2)]
+    assert med[0] > med[1] > med[2], med

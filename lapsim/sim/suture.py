@@ -32,6 +32,15 @@ The thread (:func:`add_thread_tendon`)
     the edge tiles together (the gap narrows) and dents them. Since a tendon's path is fixed when the
     model is compiled, one tendon is declared per number of holes threaded (0 .. 2 n_points, the
     holes in stitch order); exactly one is limited and drawn at a time.
+
+Friction at the holes: a tendon through sites slides without friction, so one more (unlimited,
+invisible) tendon per hole runs from the start through the holes up to hole j and ends there. Taut,
+its length is the thread on the start side of hole j, so its rate is the thread's sliding rate through
+hole j, and a ``frictionloss`` on it is a tension step at that hole: the thread on the start side
+carries up to ``f_j`` more (or less) than the other side. The runtime sets ``f_j = grip + mu theta_j T``
+every step (a linearised capstan: ``mu`` the thread-tissue coefficient, ``theta_j`` the thread's turn at
+the hole, ``T`` the thread's tension; ``grip`` the tissue's squeeze on a slack thread); see
+:mod:`lapsim.sim.puncture` for the values.
 """
 
 from __future__ import annotations
@@ -238,11 +247,12 @@ class ThreadTendonLayout:
     holes: tuple[str, ...]  # entry0, exit0, entry1, exit1, ...
     length: float
     radius: float
+    upto: tuple[str, ...] = ()  # tendon j: the start through holes 0..j, ending at hole j (hole friction)
 
     def as_dict(self) -> dict:
         return {"start_bead": self.start_bead, "end_bead": self.end_bead, "anchor_weld": self.anchor_weld,
                 "swage_weld": self.swage_weld, "stages": list(self.stages), "holes": list(self.holes),
-                "length": self.length, "radius": self.radius}
+                "length": self.length, "radius": self.radius, "upto": list(self.upto)}
 
 
 def add_thread_tendon(spec: mujoco.MjSpec, frame: TaskFrame, pad: FoamPadLayout, *, tail_body: str,
@@ -278,6 +288,12 @@ def add_thread_tendon(spec: mujoco.MjSpec, frame: TaskFrame, pad: FoamPadLayout,
         for site in [f"{prefix}/start", *holes[:k], f"{prefix}/end"]:
             t.wrap_site(site)
         stages.append(t.name)
-    return ThreadTendonLayout(start_bead=beads[0].name, end_bead=beads[1].name, anchor_weld=f"{prefix}/start_weld",
+    upto = []
+    for j in range(len(holes)):
+        t = spec.add_tendon(name=f"{prefix}/upto{j}", rgba=[0, 0, 0, 0], width=radius)
+        for site in [f"{prefix}/start", *holes[:j + 1]]:
+            t.wrap_site(site)
+        upto.append(t.name)
+    return ThreadTendonLayout(upto=tuple(upto), start_bead=beads[0].name, end_bead=beads[1].name, anchor_weld=f"{prefix}/start_weld",
                               swage_weld=f"{prefix}/end_weld", stages=tuple(stages), holes=tuple(holes),
                               length=float(length), radius=float(radius))
