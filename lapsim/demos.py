@@ -45,6 +45,7 @@ def shipped_sets_dir() -> Path:
 JOINT_UNITS = ("rad", "m")
 MAX_RATE = 1e5  # Hz: no kinematic log or simulation samples faster
 MIN_RATE = 1e-3  # Hz
+RATE_TOLERANCE = 0.1  # a set's rate and its files' median time step agree within this fraction
 MAX_NAME_BYTES = 200  # a listed file name (file systems allow 255)
 QUAT_TOLERANCE = 1e-4  # |‖q‖ - 1| allowed in a file (float32 storage rounds at ~1e-7)
 
@@ -572,6 +573,11 @@ def load_set(directory: str | os.PathLike, include_failed: bool = True) -> DemoS
                               f"says {f['n_samples']}")
         if "success" in f and f["success"] != demo.success:
             raise LapsimError(f"{path}: field 'success' is {demo.success} but {where} says {f['success']}")
+        if len(demo) >= 3:
+            measured = 1.0 / float(np.median(np.diff(demo.t)))
+            if abs(measured - m["rate"]) > RATE_TOLERANCE * m["rate"]:
+                raise LapsimError(f"{where}: field 'rate' is {m['rate']:g} Hz but {path.name} is sampled at "
+                                  f"{measured:.6g} Hz (field 't'); the rate must be the files' sampling rate")
         if include_failed or demo.success:
             demos.append(demo)
     return DemoSet(path=directory, schema_version=m["schema_version"], task=m["task"], robot=m["robot"],

@@ -282,6 +282,8 @@ def set_cases() -> dict[str, Callable]:
         "manifest rate -5": m(field("rate", -5)),
         "manifest rate string": m(field("rate", "10")),
         "manifest rate tiny": m(field("rate", 1e-300)),
+        "manifest rate 1000 over 10 Hz files": m(field("rate", 1000.0)),
+        "manifest rate 12 over 10 Hz files": m(field("rate", 12.0)),
         "manifest n_samples huge": m(lambda mm: mm["files"][0].update(n_samples=10**30)),
         "manifest files dict": m(field("files", {"a": 1})),
         "manifest joint names list of lists": m(field("joint_names", [["a"]])),

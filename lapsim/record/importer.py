@@ -49,6 +49,7 @@ _TOP_KEYS = {"task", "robot", "rate", "time", "subtasks", "automatable", "label"
              "length_unit", "angle_unit", "arms", "description"}
 _ARM_KEYS = {"joints", "joint_velocities", "tip_position", "tip_orientation", "jaw", "tip_linear_velocity",
              "tip_angular_velocity", "master_position", "master_orientation", "clutch"}
+MAX_CSV_BYTES = 2**30  # one log file
 QUAT_IMPORT_TOLERANCE = 1e-2  # |‖q‖ - 1| accepted in a log (then normalised); more is a bad quaternion
 ROTATION_TOLERANCE = 1e-2  # max |R Rᵀ - I| accepted in a log (then re-orthonormalised)
 
@@ -252,6 +253,8 @@ class _Table:
         self.path = path
         if not path.is_file():
             raise LapsimError(f"{path}: no such file")
+        if path.stat().st_size > MAX_CSV_BYTES:
+            raise LapsimError(f"{path}: {path.stat().st_size} bytes, over the {MAX_CSV_BYTES}-byte limit of one log")
         raw = path.read_bytes()
         self.sha256 = hashlib.sha256(raw).hexdigest()
         try:
