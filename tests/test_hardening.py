@@ -150,3 +150,25 @@ def test_safe_json_reader(tmp_path, text, message):
         load_json(p, expect=dict)
     assert load_json(tmp_path.joinpath("ok.json"), expect=dict) if tmp_path.joinpath("ok.json").write_text(
         json.dumps({"a": "[[[[" * 100})) else True
+
+
+def test_npz_reader_says_what_a_file_is(tmp_path):
+    import io as _io
+    import pickle  # only to write the hostile file
+
+    from lapsim.io import load_npz
+
+    buf = _io.BytesIO()
+    np.save(buf, np.zeros(3))
+    sparse = tmp_path / "sparse.npz"
+    with open(sparse, "wb") as fh:
+        fh.truncate(2 * 10**9)
+    cases = {b"": "is an empty file", b"time,x\n0,1\n": "is a text file", pickle.dumps({"a": 1}): "is a Python pickle",
+             buf.getvalue(): "is a single .npy array", b"PK\x03\x04" + b"\x01" * 40: "truncated or damaged"}
+    for data, message in cases.items():
+        p = tmp_path / "f.npz"
+        p.write_bytes(data)
+        with pytest.raises(LapsimError, match=message):
+            load_npz(p)
+    with pytest.raises(LapsimError, match="sparse file of zero bytes"):
+        load_npz(sparse)
