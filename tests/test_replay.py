@@ -317,3 +317,13 @@ def test_averaged_motions_chain_through_ik_on_the_trainer(td_set):
     assert res.completed and res.ik["n_failures"] == 0 and res.ik["n_solves"] > 0
     assert all(s["jaw"].startswith("mean jaw of the set") for s in res.plan["segments"])
     assert res.tracking["left"]["tip_rms_mm"] < 3.0 and res.tracking["right"]["tip_rms_mm"] < 3.0
+
+
+def test_a_failed_replay_names_each_criterion_that_failed(td_set):
+    """The first second of a tissue division: it completes, divides nothing, and the report says so."""
+    res = replay(_demo_mapping(td_set.demos[0], t_end=1.0), "tissue_division", settle=0.2)
+    assert res.completed and not res.success
+    assert res.reason == ("the task's success check failed: not duct divided; not held while cut; "
+                          "not cut ends apart")
+    task = get_task("tissue_division")
+    assert task.failed_criteria(task.make_scene()) == ["duct divided", "held while cut", "cut ends apart"]

@@ -17,7 +17,6 @@ from __future__ import annotations
 import os
 import time
 from concurrent.futures import ProcessPoolExecutor
-from typing import Callable
 
 import numpy as np
 
@@ -36,47 +35,9 @@ SUBTASK_VARIATION = {"pin_transfer": 0.05, "running_suture": 0.03}
 
 
 # ------------------------------------------------------------------------------------------ criteria
-def _tissue_division(task, scene) -> dict[str, bool]:
-    from lapsim.tasks.tissue_division import MIN_GAP, division_gaps, grasp_intervals
-
-    cuts = [e for e in scene.events if e.kind == "cut"]
-    vertices = set(scene.spec.tissue["duct"].vertex_bodies)
-    held = bool(cuts) and any(a <= cuts[0].time <= b and target in vertices for a, b, target in
-                              grasp_intervals(scene.events, "left", end_time=scene.time + 1.0))
-    gaps = division_gaps(scene)
-    return {"duct divided": bool(cuts), "held while cut": held,
-            "cut ends apart": bool(gaps) and max(g for _, g in gaps) > MIN_GAP}
-
-
-def _clip_deployment(task, scene) -> dict[str, bool]:
-    from lapsim.tasks.clip_deployment import ON_DUCT, clip_positions
-
-    lo, hi = scene.spec.tissue["clip_zone"]
-    near = scene.spec.tissue["duct"].radius + ON_DUCT
-    attached = [(s, dist) for _, s, dist, on in clip_positions(scene) if on]
-    return {"clip attached": bool(attached), "clip on the duct": any(dist <= near for _, dist in attached),
-            "clip in the zone": any(dist <= near and lo <= s <= hi for s, dist in attached)}
-
-
-def _pin_transfer(task, scene) -> dict[str, bool]:
-    radius = float(scene.spec.tissue.get("place_radius", 0.005))
-    goals = scene.spec.tissue["pin_goal"]
-    return {f"{pin} on {goals[pin]}": err <= radius for pin, err in task.pin_errors(scene).items()}
-
-
-def _running_suture(task, scene) -> dict[str, bool]:
-    passes = task.passes(scene)
-    n = len(scene.spec.tissue["entry"])
-    return {f"pass {i}": passes[:i + 1] == list(range(i + 1)) for i in range(n)}
-
-
-CRITERIA: dict[str, Callable] = {"tissue_division": _tissue_division, "clip_deployment": _clip_deployment,
-                                 "pin_transfer": _pin_transfer, "running_suture": _running_suture}
-
-
 def criteria(task, scene) -> dict[str, bool]:
-    """Each success criterion of ``task`` read from the scene's physics state (and its events)."""
-    return CRITERIA[task.name](task, scene)
+    """Each success criterion of ``task`` read from the scene's physics state (``Task.criteria``)."""
+    return task.criteria(scene)
 
 
 # ------------------------------------------------------------------------------------------ one run

@@ -97,7 +97,9 @@ def replay(source: Any, task: Any, *, jitter_seed: int | None = None, demoset=No
     if not out["completed"] and out["reason"] is None:
         out["reason"] = "the replay did not complete"
     if out["completed"] and not success and out["reason"] is None:
-        out["reason"] = "the task's success check failed"
+        failed = task.failed_criteria(scene)
+        out["reason"] = ("the task's success check failed: " + "; ".join(f"not {c}" for c in failed)) if failed \
+            else "the task's success check failed"
     n_ik_fail = runner.n_ik_failures
     return ReplayResult(
         task=task.name, scene=scene.name, robot=task.robot,

@@ -66,8 +66,17 @@ class Task(ABC):
         return TrainerHandles() if self.robot == "laptrainer" else MasterConsole()
 
     @abstractmethod
+    def criteria(self, scene: Scene) -> dict[str, bool]:
+        """Each success criterion of the task, by name, judged from the physics state (and its events)."""
+
     def success(self, scene: Scene) -> bool:
-        """Whether the task is accomplished, judged from the physics state (and its events)."""
+        """Whether the task is accomplished: every one of its :meth:`criteria` holds."""
+        checks = self.criteria(scene)
+        return bool(checks) and all(checks.values())
+
+    def failed_criteria(self, scene: Scene) -> list[str]:
+        """The names of the criteria that do not hold (empty when the task succeeded)."""
+        return [name for name, ok in self.criteria(scene).items() if not ok]
 
     @abstractmethod
     def oracle(self, scene: Scene, operator: Operator) -> Iterator[Command]:

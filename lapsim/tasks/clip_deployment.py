@@ -86,14 +86,15 @@ class ClipDeployment(Task):
     #: withdraw toward their trocars (tissue_division.release_and_withdraw). Off in the recorded sets.
     end_release = False
 
-    def success(self, scene: Scene) -> bool:
+    def criteria(self, scene: Scene) -> dict[str, bool]:
         """A clip attached to the duct (on its axis, within 2 mm of its surface) inside the marked
         clip zone, and no clip on the artery or off the duct (:func:`clip_errors`)."""
-        if clip_errors(scene):
-            return False
         lo, hi = scene.spec.tissue["clip_zone"]
         near = scene.spec.tissue["duct"].radius + ON_DUCT
-        return any(attached and dist <= near and lo <= s <= hi for _, s, dist, attached in clip_positions(scene))
+        attached = [(s, dist) for _, s, dist, on in clip_positions(scene) if on]
+        return {"clip attached": bool(attached), "clip on the duct": any(dist <= near for _, dist in attached),
+                "clip in the zone": any(dist <= near and lo <= s <= hi for s, dist in attached),
+                "no misplaced clip": not clip_errors(scene)}
 
     # ------------------------------------------------------------------------------------ oracle
     def oracle(self, scene: Scene, operator: Operator) -> Iterator[Command]:

@@ -125,9 +125,11 @@ class PinTransfer(Task):
             out[pin] = float(np.linalg.norm((pos - target)[:2])) if (upright and on_face and free) else np.inf
         return out
 
-    def success(self, scene: Scene) -> bool:
+    def criteria(self, scene: Scene) -> dict[str, bool]:
+        """Each pin upright in its goal target (within ``place_radius`` of it)."""
         radius = float(scene.spec.tissue.get("place_radius", 0.005))
-        return all(e <= radius for e in self.pin_errors(scene).values())
+        goals = scene.spec.tissue["pin_goal"]
+        return {f"{pin} on {goals[pin]}": err <= radius for pin, err in self.pin_errors(scene).items()}
 
     # ------------------------------------------------------------------ geometry
     def grip_rotation(self, scene: Scene, point: np.ndarray, angles=None) -> np.ndarray:

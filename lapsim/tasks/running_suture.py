@@ -151,8 +151,13 @@ class RunningSuture(Task):
                 out.append(int(i))
         return out
 
-    def success(self, scene: Scene) -> bool:
-        return self.passes(scene) == list(range(len(scene.spec.tissue["entry"])))
+    def criteria(self, scene: Scene) -> dict[str, bool]:
+        """Each stitch passed, in order, and no pass beyond the last stitch."""
+        passes = self.passes(scene)
+        n = len(scene.spec.tissue["entry"])
+        checks = {f"stitch {i + 1} passed in order": passes[:i + 1] == list(range(i + 1)) for i in range(n)}
+        checks["no extra pass"] = len(passes) <= n
+        return checks
 
     # ------------------------------------------------------------------ oracle
     def oracle(self, scene: Scene, operator: Operator) -> Iterator[Command]:

@@ -279,18 +279,15 @@ class TissueDivision(Task):
     #: end with the grasper still holding the stump.
     end_release = False
 
-    def success(self, scene: Scene) -> bool:
-        """The duct divided while the left grasper held it, and its cut ends apart at the end."""
+    def criteria(self, scene: Scene) -> dict[str, bool]:
+        """The duct divided, while the left grasper held it, and its cut ends apart at the end."""
         cuts = [e for e in scene.events if e.kind == "cut"]
-        if not cuts:
-            return False
-        duct = scene.spec.tissue["duct"]
-        vertices = set(duct.vertex_bodies)
-        t_cut = cuts[0].time
-        held = any(a <= t_cut <= b and target in vertices
-                   for a, b, target in grasp_intervals(scene.events, "left", end_time=scene.time + 1.0))
+        vertices = set(scene.spec.tissue["duct"].vertex_bodies)
+        held = bool(cuts) and any(a <= cuts[0].time <= b and target in vertices for a, b, target in
+                                  grasp_intervals(scene.events, "left", end_time=scene.time + 1.0))
         gaps = division_gaps(scene)
-        return bool(held and gaps and max(g for _, g in gaps) > MIN_GAP)
+        return {"duct divided": bool(cuts), "held while cut": held,
+                "cut ends apart": bool(gaps) and max(g for _, g in gaps) > MIN_GAP}
 
     # ------------------------------------------------------------------------------------ oracle
     def oracle(self, scene: Scene, operator: Operator) -> Iterator[Command]:
