@@ -42,7 +42,7 @@ def test_scenes_table_lists_every_scene_with_its_dof(capsys):
     out = capsys.readouterr().out
     rows = {line.split()[0]: line.split() for line in out.splitlines()[2:]}
     assert set(rows) == {"laptrainer", "davinci", "laptrainer_tissue_division", "laptrainer_clip_deployment",
-                         "davinci_pin_transfer", "davinci_running_suture"}
+                         "davinci_pin_transfer", "davinci_running_suture", "davinci_running_suture_tissue"}
     for name, cells in rows.items():
         assert cells[1] == ("laptrainer" if name.startswith("laptrainer") else "davinci")
         assert int(cells[2]) == (10 if name.startswith("laptrainer") else 14)

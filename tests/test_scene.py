@@ -24,9 +24,9 @@ UNSTABLE_XML = """
 """
 
 
-def test_scene_names_lists_the_six_scenes():
+def test_scene_names_lists_the_seven_scenes():
     assert scene_names() == ["laptrainer", "davinci", "laptrainer_tissue_division", "laptrainer_clip_deployment",
-                             "davinci_pin_transfer", "davinci_running_suture"]
+                             "davinci_pin_transfer", "davinci_running_suture", "davinci_running_suture_tissue"]
     assert scene_names(task_scenes_only=True) == scene_names()[2:]
 
 

@@ -283,3 +283,63 @@ def test_friction_at_the_holes_makes_pulling_through_the_stitches_harder():
     # fewer holes, less friction: the force falls as the thread leaves them one by one
     med = [np.median(f_fr[st_fr == k]) for k in (6, 4, 2)]
     assert med[0] > med[1] > med[2], med
+
+
+# --------------------------------------------------------------------------- the da Vinci scene variant
+def _pixels(m, d, cam, points, width=640, height=480):
+    """Pinhole projection of world points through a MuJoCo camera (it looks along its -z, y up)."""
+    f = (height / 2) / np.tan(np.radians(m.cam_fovy[cam]) / 2)
+    R = d.cam_xmat[cam].reshape(3, 3)
+    out = []
+    for p in points:
+        c = R.T @ (np.asarray(p) - d.cam_xpos[cam])
+        assert c[2] < 0, "behind the camera"
+        out.append([width / 2 + f * c[0] / -c[2], height / 2 - f * c[1] / -c[2]])
+    return np.array(out)
+
+
+def test_tissue_suture_scene_frames_the_needle_and_the_stitches():
+    from lapsim.sim import load_scene
+
+    sc = load_scene("davinci_running_suture_tissue")
+    try:
+        m, d = sc.model, sc.data
+        cam = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, "endoscope")
+        site = lambda n: d.site_xpos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, n)]
+        nd = sc.spec.tissue["needle"]
+        ends = _pixels(m, d, cam, [site(nd["tip_site"]), site(nd["tail_site"])])
+        assert np.linalg.norm(ends[0] - ends[1]) >= 40.0, ends  # the 26 mm needle's chord
+        o, R = sc.task_frame()
+        marks = [o + R @ np.asarray(p) for p in sc.spec.tissue["entry"] + sc.spec.tissue["exit"]]
+        px = _pixels(m, d, cam, marks)
+        assert ((px > 0) & (px < [640, 480])).all(), px  # every stitch mark is in the frame
+        assert (ends > 0).all() and (ends < [640, 480]).all(), ends
+    finally:
+        sc.close()
+
+
+def test_tissue_suture_scene_sews_one_stitch_and_the_thread_closes_it():
+    """scripts/render_suture.py's drive (the needle's park weld moved like a grasper) in the robot scene:
+    puncture, exit, the tail through, then the thread drawn tight across the incision."""
+    import importlib.util
+    from pathlib import Path
+
+    from lapsim.sim import scenes
+    from lapsim.sim.scene import Scene
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "render_suture.py"
+    spec = importlib.util.spec_from_file_location("render_suture", path)
+    rs = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(rs)
+    sc = Scene(scenes.build(rs.SCENE, thread_length=rs.THREAD_LENGTH))
+    try:
+        res = rs.sew(sc, lambda phase: None)  # Scene.step raises on a MuJoCo warning or a NaN
+    finally:
+        sc.close()
+    assert [e["kind"] for e in res["events"]] == ["puncture", "needle_exit", "stitch_done"]
+    st = res["report"][0]
+    assert st["state"] == "done" and st["threaded"]
+    assert st["entry_error_mm"] < 2.0 and st["exit_error_mm"] < 2.0
+    assert st["peak_force_N"] < puncture.TEAR_FORCE
+    assert st["peak_tension_N"] > 0.5 and st["gap_closure_mm"] > 1.0  # the drawn thread narrows the gap
+    assert not any(res["warnings"])

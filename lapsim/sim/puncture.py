@@ -81,6 +81,7 @@ AXIS_OFFSET = 0.005  # m
 TISSUE_FRICTION = 0.25  # N along the arc while inserted (a frictionloss of 0.25 N x r about the hinge)
 HOLE_FRICTION = 0.2  # thread-tissue friction coefficient at a hole (braided suture on foam/tissue: 0.1-0.3)
 HOLE_GRIP = 0.01  # N: the tissue's squeeze on a slack thread, per hole
+HIDDEN_GROUP = 5  # the tendon group the thread's inactive stages and the friction tendons are in (not drawn)
 WITHDRAW_MARGIN = 0.001  # m of arc: withdrawn when the entry hole is this far ahead of the tip
 _EQ = mujoco.mjtConstraint.mjCNSTR_EQUALITY
 _TLIM = mujoco.mjtConstraint.mjCNSTR_LIMIT_TENDON
@@ -162,6 +163,10 @@ class SutureProxy:
         self.entry_tiles = [_id(model, B, t) for t in pad.entry_tiles]
         self.exit_tiles = [_id(model, B, t) for t in pad.exit_tiles]
         self.tile_geom = {int(model.geom_bodyid[g]): g for g in (_id(model, G, n) for n in pad.tile_geoms)}
+        self._is_needle_geom = np.zeros(model.ngeom, bool)
+        self._is_needle_geom[self.needle_geoms] = True
+        self._is_entry_geom = np.zeros(model.ngeom, bool)
+        self._is_entry_geom[[self.tile_geom[t] for t in self.entry_tiles]] = True
         self.hinge = [tuple(_id(model, E, n) for n in pair) for pair in spec.hinges]
         self.holes = [_id(model, S, h) for h in spec.thread.holes]
         self.stages = [_id(model, T, t) for t in spec.thread.stages]
@@ -179,7 +184,7 @@ class SutureProxy:
         if model.body_jntnum[self.needle] != 1 or model.jnt_type[model.body_jntadr[self.needle]] != mujoco.mjtJoint.mjJNT_FREE:
             raise LapsimError(f"suture proxy: the needle {spec.needle_body!r} must have exactly one free joint")
         self._saved = {k: getattr(model, k).copy() for k in ("eq_data", "site_pos", "tendon_limited", "dof_frictionloss", "tendon_frictionloss",
-                                                              "tendon_rgba", "geom_contype")}
+                                                              "tendon_rgba", "tendon_group", "geom_contype")}
         self._marks = model.site_pos[self.holes].copy()  # the marks, in the tiles' frames
 
     # ----------------------------------------------------------------- state
@@ -192,13 +197,16 @@ class SutureProxy:
         self.stage = 0
         self._prev_tip_z: dict[int, float] = {}
         self._collide = True
+        self._friction_on = True
         self._set_stage(model, 0)
 
     def _set_stage(self, model, k: int) -> None:
         model.tendon_limited[self.stages] = 0
         model.tendon_rgba[self.stages, 3] = 0.0
+        model.tendon_group[self.stages] = HIDDEN_GROUP  # not drawn (a transparent tendon still casts a shadow)
         model.tendon_limited[self.stages[k]] = 1
         model.tendon_rgba[self.stages[k], 3] = 1.0
+        model.tendon_group[self.stages[k]] = self._saved["tendon_group"][self.stages[k]]
         self.stage = k
 
     def _set_needle_collision(self, model, on: bool) -> None:
@@ -263,26 +271,38 @@ class SutureProxy:
         self.active_tiles = []
         self.current = None
 
+    @staticmethod
+    def _efc_rows(data, kind: int, obj_ids) -> dict[int, list[float]]:
+        """The constraint forces of the rows of type ``kind`` belonging to the objects ``obj_ids``, as
+        {id: [force, ...]} (plain Python over the 20-60 rows of a step: a numpy mask costs more here)."""
+        want = set(obj_ids)
+        out: dict[int, list[float]] = {}
+        types, ids, force = data.efc_type.tolist(), data.efc_id.tolist(), data.efc_force.tolist()
+        for t, i, f in zip(types, ids, force):
+            if t == kind and i in want:
+                out.setdefault(i, []).append(f)
+        return out
+
     def _hinge_wrench(self, data) -> tuple[float, float]:
         """Resultant force (N) and twist torque about the circle centre (N m) the active hinges apply."""
         if not self.active_tiles:
             return 0.0, 0.0
-        rows = data.efc_type == _EQ
-        ids = data.efc_id
-        f_tot, tau = np.zeros(3), np.zeros(3)
-        axis = data.xmat[self.needle].reshape(3, 3)[:, 2] * self.spec.axis_offset
+        rows = self._efc_rows(data, _EQ, [e for k in self.active_tiles for e in self.hinge[k]])
+        fx = fy = fz = tx = ty = tz = 0.0
+        a = data.xmat[self.needle].tolist()  # row-major 3x3: the needle's z axis is (a[2], a[5], a[8])
+        h = self.spec.axis_offset
+        ax, ay, az = a[2] * h, a[5] * h, a[8] * h
         for k in self.active_tiles:
-            fc = data.efc_force[rows & (ids == self.hinge[k][0])]
-            fa = data.efc_force[rows & (ids == self.hinge[k][1])]
-            if fc.size == 3 and fa.size == 3:
-                f_tot += fc + fa
-                tau += np.cross(axis, fa)
-        return float(np.linalg.norm(f_tot)), float(np.linalg.norm(tau))
+            fc, fa = rows.get(self.hinge[k][0], ()), rows.get(self.hinge[k][1], ())
+            if len(fc) == 3 and len(fa) == 3:
+                fx, fy, fz = fx + fc[0] + fa[0], fy + fc[1] + fa[1], fz + fc[2] + fa[2]
+                tx, ty, tz = tx + ay * fa[2] - az * fa[1], ty + az * fa[0] - ax * fa[2], tz + ax * fa[1] - ay * fa[0]
+        return math.sqrt(fx * fx + fy * fy + fz * fz), math.sqrt(tx * tx + ty * ty + tz * tz)
 
     def tension(self, data) -> float:
         """The thread's tension (N): the active stage tendon's limit force (0 when slack)."""
-        sel = (data.efc_type == _TLIM) & (data.efc_id == self.stages[self.stage])
-        return float(np.abs(data.efc_force[sel]).sum())
+        k = self.stages[self.stage]
+        return float(sum(abs(f) for f in self._efc_rows(data, _TLIM, (k,)).get(k, ())))
 
     def gap(self, data, i: int) -> float:
         """The incision's width at stitch ``i`` (m): the rest gap less the edges' travel toward it."""
@@ -335,6 +355,12 @@ class SutureProxy:
         return ev
 
     def _try_puncture(self, model, data, tip, ev, t) -> None:
+        # the common case first (a few us): no contact between the needle and an entry tile
+        if not self._collide or data.ncon == 0:
+            return
+        g = data.contact.geom[:data.ncon]
+        if not (self._is_needle_geom[g].any(axis=1) & self._is_entry_geom[g].any(axis=1)).any():
+            return
         for i, tile in enumerate(self.entry_tiles):
             st = self.stitches[i]
             if st.state not in ("open",) or not self._collide:
@@ -352,7 +378,7 @@ class SutureProxy:
                     force += abs(f6[0])
             if force < self.spec.puncture_force:
                 continue
-            r, arc = self.spec.needle_radius, self.spec.needle_arc
+            arc = self.spec.needle_arc
             R = data.xmat[self.needle].reshape(3, 3)
             travel = R @ np.array([-math.sin(arc), math.cos(arc), 0.0])
             inward = -data.xmat[tile].reshape(3, 3)[:, 2]
@@ -413,20 +439,25 @@ class SutureProxy:
     def _hole_friction(self, model, data) -> None:
         """Set each hole's friction from the thread's turn there and its tension (module docstring of
         :mod:`lapsim.sim.suture`); holes off the active path get none."""
-        if not self.upto:
+        if not self.upto or self.stage == 0:
+            if self.upto and self._friction_on:
+                model.tendon_frictionloss[self.upto] = 0.0
+                self._friction_on = False
             return
+        self._friction_on = True
         model.tendon_frictionloss[self.upto] = 0.0
-        if self.stage == 0:
-            return
         tension = self.tension(data)
-        pts = [data.xpos[self.start_bead], *(data.site_xpos[h] for h in self.holes[:self.stage]),
-               data.xpos[self.end_bead]]
+        grip, mu = self.spec.hole_grip, self.spec.hole_friction
+        sx, sy = data.site_xpos, data.xpos
+        pts = [sy[self.start_bead], *(sx[h] for h in self.holes[:self.stage]), sy[self.end_bead]]
+        pts = [(float(p[0]), float(p[1]), float(p[2])) for p in pts]
+        fl = model.tendon_frictionloss
         for j in range(self.stage):
-            a, h, c = pts[j], pts[j + 1], pts[j + 2]
-            u, w = h - a, c - h
-            nu, nw = np.linalg.norm(u), np.linalg.norm(w)
-            theta = math.acos(float(np.clip(u @ w / (nu * nw), -1, 1))) if nu > 1e-9 and nw > 1e-9 else 0.0
-            model.tendon_frictionloss[self.upto[j]] = self.spec.hole_grip + self.spec.hole_friction * theta * tension
+            (a0, a1, a2), (h0, h1, h2), (c0, c1, c2) = pts[j], pts[j + 1], pts[j + 2]
+            u0, u1, u2, w0, w1, w2 = h0 - a0, h1 - a1, h2 - a2, c0 - h0, c1 - h1, c2 - h2
+            nn = math.sqrt((u0 * u0 + u1 * u1 + u2 * u2) * (w0 * w0 + w1 * w1 + w2 * w2))
+            theta = math.acos(max(-1.0, min(1.0, (u0 * w0 + u1 * w1 + u2 * w2) / nn))) if nn > 1e-18 else 0.0
+            fl[self.upto[j]] = grip + mu * theta * tension
 
     def _thread(self, model, data) -> None:
         self._hole_friction(model, data)

@@ -290,7 +290,7 @@ def add_thread_tendon(spec: mujoco.MjSpec, frame: TaskFrame, pad: FoamPadLayout,
         stages.append(t.name)
     upto = []
     for j in range(len(holes)):
-        t = spec.add_tendon(name=f"{prefix}/upto{j}", rgba=[0, 0, 0, 0], width=radius)
+        t = spec.add_tendon(name=f"{prefix}/upto{j}", rgba=[0, 0, 0, 0], width=radius, group=5)  # not drawn
         for site in [f"{prefix}/start", *holes[:j + 1]]:
             t.wrap_site(site)
         upto.append(t.name)

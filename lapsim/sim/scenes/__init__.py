@@ -36,6 +36,9 @@ _ENTRIES = [
                "training pod with three pins and four cardinal targets N/E/S/W", True),
     SceneEntry("davinci_running_suture", "davinci", "lapsim.sim.scenes.davinci_tasks", "build_running_suture",
                "suture pad with three entry/exit pairs, a needle and a thread", True),
+    SceneEntry("davinci_running_suture_tissue", "davinci", "lapsim.sim.scenes.davinci_tasks",
+               "build_running_suture_tissue",
+               "physical suture: foam pad with an incision, needle puncture, thread through the stitches", True),
 ]
 REGISTRY: dict[str, SceneEntry] = {e.name: e for e in _ENTRIES}
 

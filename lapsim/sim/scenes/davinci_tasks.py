@@ -150,3 +150,80 @@ def build_running_suture(seed: int | None = None, jitter: float | None = None, t
     }
     return SceneSpec(name=name, robot="davinci", arms=arms, spec=spec, proxies=proxies, task_frame=task_site,
                      description="suture pad with three entry/exit pairs, a needle and a thread", tissue=tissue)
+
+
+# ------------------------------------------------------------------------------------------ physical suture
+#: the physical needle's mass (kg): MuJoCo's contacts on the real 1 g wire are too soft to load a
+#: tissue tile to the 0.7 N puncture force before slipping (measured on the suture bench)
+TISSUE_NEEDLE_MASS = 0.01
+#: where the endoscope of the physical-suture scene is (task frame, m) and what it looks at: 11 cm from
+#: the pad, looking down at 65 deg between the tools (they stay below the stitches in the frame), so
+#: that the needle's 20 mm chord spans ~70 px of a 640 x 480 frame (fovy 60)
+TISSUE_CAMERA_EYE = (0.0, -0.04, 0.105)
+TISSUE_CAMERA_TARGET = (0.0, 0.0, 0.012)
+TISSUE_PARK_LIFT = 0.01
+
+
+def _look_at_quat(eye, target) -> np.ndarray:
+    """A camera's orientation (MuJoCo: it looks along its -z with y up) looking from ``eye`` at ``target``."""
+    from lapsim import geometry
+
+    z = np.asarray(eye, float) - np.asarray(target, float)
+    z /= np.linalg.norm(z)
+    x = np.cross([0.0, 0.0, 1.0], z)
+    x /= np.linalg.norm(x)
+    return np.asarray(geometry.mj_mat2quat(np.stack([x, np.cross(z, x), z], axis=1)), float)
+
+
+def build_running_suture_tissue(seed: int | None = None, jitter: float | None = None,
+                                thread_length: float = 0.25) -> SceneSpec:
+    """The running suture with needle-tissue physics (issue 9; :mod:`lapsim.sim.suture` and
+    :mod:`lapsim.sim.puncture`): the tiled foam pad with its incision, a 10 g needle parked 10 mm above
+    stitch 0's approach pose (welded to the pad until a grasp holds it), a thread from the pad's start
+    anchor to the needle's tail running through the stitches as they are sewn, the grasp proxies and the
+    suture proxy (puncture, hinge, tear, exit, thread stages, hole friction). The endoscope is moved close
+    to the pad (``TISSUE_CAMERA_EYE``). ``tissue`` holds ``entry``/``exit`` (the marks), ``start``/``end``,
+    ``pad``, ``needle``, ``thread``, ``park``, ``surface_z`` and the arms."""
+    from lapsim.sim import puncture, suture
+
+    name = "davinci_running_suture_tissue"
+    rng, j = _perturbation(seed, jitter, name)
+    spec, arms, task_site, frame = _robot()
+    center, yaw = (0.0, 0.0), 0.0
+    if rng is not None:
+        center = tuple(rng.uniform(-j, j, 2))
+        yaw = float(rng.uniform(-j / 0.05, j / 0.05))
+    pad = suture.add_foam_pad(spec, frame, center=center, yaw=yaw)
+    pos, quat = suture.stitch_needle_pose(pad, 0)
+    pos = pos + np.array([0.0, 0.0, TISSUE_PARK_LIFT])
+    needle = props.add_needle(spec, frame, pos=pos, quat=quat, mass=TISSUE_NEEDLE_MASS)
+    for k in range(6):  # a darker steel than the default: legible on the foam at 3 px of wire
+        spec.geom(f"{needle.body}/seg{k}").rgba = [0.35, 0.37, 0.42, 1.0]
+    thread = suture.add_thread_tendon(spec, frame, pad, tail_body=needle.tail_body,
+                                      tail_pos=needle.initial_point(0.0), length=thread_length)
+    cam = spec.camera("endoscope")
+    cam.pos = frame.point(TISSUE_CAMERA_EYE)
+    cam.quat = frame.orientation(_look_at_quat(TISSUE_CAMERA_EYE, TISSUE_CAMERA_TARGET))
+    proxies = [add_grasp(spec, arm, needle.grip_bodies, jaw_joint=f"{arm}/jaw") for arm in arms]
+    proxies.append(add_needle_park(spec, needle.body, pad.base_body))
+    proxies.append(puncture.add_suture_proxy(spec, pad, thread, needle_body=needle.body, tip_site=needle.tip_site,
+                                             needle_radius=needle.radius, needle_arc=needle.arc))
+    layout = pad.as_dict()
+    tissue = {
+        "pad": layout,
+        "entry": layout["entry"],
+        "exit": layout["exit"],
+        "start": layout["start"],
+        "end": layout["end"],
+        "park": {"pos": [float(v) for v in pos], "quat": [float(v) for v in quat]},
+        "surface_z": pad.surface_z,
+        "needle": needle.as_dict(),
+        "thread": thread.as_dict(),
+        "right_arm": arms[0],
+        "left_arm": arms[1],
+        "seed": seed,
+        "jitter": j,
+    }
+    return SceneSpec(name=name, robot="davinci", arms=arms, spec=spec, proxies=proxies, task_frame=task_site,
+                     description="physical suture: foam pad with an incision, needle puncture, thread through the stitches",
+                     tissue=tissue)
