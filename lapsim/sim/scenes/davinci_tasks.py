@@ -156,9 +156,9 @@ def build_running_suture(seed: int | None = None, jitter: float | None = None, t
 #: the physical needle's mass (kg): MuJoCo's contacts on the real 1 g wire are too soft to load a
 #: tissue tile to the 0.7 N puncture force before slipping (measured on the suture bench)
 TISSUE_NEEDLE_MASS = 0.01
-#: where the endoscope of the physical-suture scene is (task frame, m) and what it looks at: 11 cm from
+#: where the endoscope of the physical-suture scene is (task frame, m) and what it looks at: 10 cm from
 #: the pad, looking down at 65 deg between the tools (they stay below the stitches in the frame), so
-#: that the needle's 20 mm chord spans ~70 px of a 640 x 480 frame (fovy 60)
+#: that the parked needle's 20 mm chord spans 81 px of a 640 x 480 frame (fovy 60)
 TISSUE_CAMERA_EYE = (0.0, -0.04, 0.105)
 TISSUE_CAMERA_TARGET = (0.0, 0.0, 0.012)
 TISSUE_PARK_LIFT = 0.01
