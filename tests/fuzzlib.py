@@ -57,6 +57,10 @@ def make_base(root: Path) -> dict[str, Path]:
     ds = load_set(ds_dir)
     model = GMRModel(primitives="kmeans", n_components=3).fit_demoset(ds, arm="left", space="joint")
     model.save(root / "gmr_left.npz")
+    from lapsim.learn import CompletionRecognizer, CurveAverager
+
+    CurveAverager(subtask=1, arm="left").fit_demoset(ds).save(root / "average.npz")
+    CompletionRecognizer(subtask=0).fit_demoset(ds).save(root / "recognizer.npz")
     # a CSV log (40 Hz, ms) and its mapping
     n = 40
     t = np.arange(n) * 25
@@ -68,7 +72,8 @@ def make_base(root: Path) -> dict[str, Path]:
                "arms": {"R": {"joints": [{"name": "yaw", "column": "yaw", "unit": "rad"}],
                               "tip_position": ["px", "py", "pz"]}}}
     (root / "map.json").write_text(json.dumps(mapping))
-    return {"set": ds_dir, "model": root / "gmr_left.npz", "csv": root / "log.csv", "mapping": root / "map.json",
+    return {"set": ds_dir, "model": root / "gmr_left.npz", "average": root / "average.npz",
+            "recognizer": root / "recognizer.npz", "csv": root / "log.csv", "mapping": root / "map.json",
             "root": root}
 
 
@@ -172,9 +177,9 @@ def _edit_demo(base, case_dir: Path, change) -> Path:
     return d
 
 
-def _edit_model(base, case_dir: Path, change) -> Path:
+def _edit_model(base, case_dir: Path, change, which: str = "model") -> Path:
     p = case_dir / "model.npz"
-    arrays = _npz_arrays(base["model"])
+    arrays = _npz_arrays(base[which])
     header = json.loads(str(arrays["__header__"]))
     res = change(arrays, header, p)
     if res is None:
@@ -389,6 +394,35 @@ def model_cases() -> dict[str, Callable]:
     } | {}
 
 
+def other_model_cases() -> dict[str, Callable]:
+    """The curve-average and recognizer models: the same validator, other fields."""
+    def om(which, k, v):
+        def change(a, h, p):
+            a[k] = v(a)
+        return lambda base, cd: _model_readers(_edit_model(base, cd, change, which), cd)
+
+    def omh(which, fn):
+        def change(a, h, p):
+            fn(h)
+        return lambda base, cd: _model_readers(_edit_model(base, cd, change, which), cd)
+
+    return {
+        "average NaN": om("average", "average", lambda a: a["average"] * np.nan),
+        "average not unit quaternions": om("average", "average", lambda a: a["average"] * 2.0),
+        "average one sample": om("average", "average", lambda a: a["average"][:1]),
+        "average strings": om("average", "average", lambda a: a["average"].astype(str)),
+        "average rate negative": omh("average", lambda h: h["meta"].__setitem__("rate", -8.3)),
+        "average rate string": omh("average", lambda h: h["meta"].__setitem__("rate", "8.3")),
+        "recognizer startprob -1": om("recognizer", "startprob", lambda a: -np.ones_like(a["startprob"])),
+        "recognizer transmat NaN": om("recognizer", "transmat", lambda a: a["transmat"] * np.nan),
+        "recognizer covars zero": om("recognizer", "covars", lambda a: np.zeros_like(a["covars"])),
+        "recognizer weights 2": om("recognizer", "weights", lambda a: a["weights"] * 2),
+        "recognizer obs_scale zero": om("recognizer", "obs_scale", lambda a: np.zeros_like(a["obs_scale"])),
+        "recognizer rate zero": omh("recognizer", lambda h: h["meta"].__setitem__("rate", 0)),
+        "recognizer header list": omh("recognizer", lambda h: h.__setitem__("meta", [])),
+    }
+
+
 def _mc_wrap(cases: dict) -> dict:
     out = {}
     for k, v in cases.items():
@@ -534,7 +568,7 @@ def resume_cases() -> dict[str, Callable]:
 
 def all_cases() -> dict[str, Callable]:
     out = {}
-    for group, cases in (("set", set_cases()), ("model", _mc_wrap(model_cases())), ("import", import_cases()),
+    for group, cases in (("set", set_cases()), ("model", _mc_wrap(model_cases())), ("model", other_model_cases()), ("import", import_cases()),
                          ("args", argument_cases()), ("resume", resume_cases())):
         for k, v in cases.items():
             out[f"{group}: {k}"] = v
