@@ -274,10 +274,18 @@ class SutureProxy:
     @staticmethod
     def _efc_rows(data, kind: int, obj_ids) -> dict[int, list[float]]:
         """The constraint forces of the rows of type ``kind`` belonging to the objects ``obj_ids``, as
-        {id: [force, ...]} (plain Python over the 20-60 rows of a step: a numpy mask costs more here)."""
+        {id: [force, ...]}. MuJoCo orders the rows equality (``ne``), friction (``nf``), limits (``nl``),
+        contacts: only the block of ``kind`` is read, in plain Python (a numpy mask costs more here)."""
+        if kind == _EQ:
+            lo, hi = 0, int(data.ne)
+        else:  # a limit
+            lo = int(data.ne) + int(data.nf)
+            hi = lo + int(data.nl)
         want = set(obj_ids)
         out: dict[int, list[float]] = {}
-        types, ids, force = data.efc_type.tolist(), data.efc_id.tolist(), data.efc_force.tolist()
+        if hi <= lo:
+            return out
+        types, ids, force = data.efc_type[lo:hi].tolist(), data.efc_id[lo:hi].tolist(), data.efc_force[lo:hi].tolist()
         for t, i, f in zip(types, ids, force):
             if t == kind and i in want:
                 out.setdefault(i, []).append(f)
