@@ -357,6 +357,28 @@ def test_running_suture_first_needle_pass_is_a_milestone():
     env.close()
 
 
+def test_running_suture_reward_follows_the_reach_for_the_needle():
+    """Random actions earn a non-zero reward (the potential rewards reaching for the needle), and while no
+    tool holds it the progress is 0.3 closeness of the nearer jaw gap to the needle's grip site (from MuJoCo)."""
+    env = _make("lapsim/RunningSuture-v0")
+    env.reset(seed=3)
+    scene = env.unwrapped.scene
+    m, d = scene.model, scene.data
+    sid = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, n) for n in ("psm1/grasp", "psm2/grasp", "needle/grasp")]
+    env.action_space.seed(3)
+    rewards = []
+    for _ in range(400):
+        obs, r, term, trunc, info = env.step(env.action_space.sample())
+        rewards.append(r)
+        jaw = min(np.linalg.norm(d.site_xpos[sid[k]] - d.site_xpos[sid[2]]) for k in (0, 1))
+        assert _feature(env, obs, "jaw_to_needle") == pytest.approx(float(jaw), abs=1e-9)
+        if info["milestones"] == 0 and not _feature(env, obs, "right_holds_needle") \
+                and not _feature(env, obs, "left_holds_needle"):
+            assert info["progress"] == pytest.approx(0.3 * max(0.0, 1 - jaw / 0.08) / 3, abs=1e-9)
+    assert np.count_nonzero(rewards) > 50
+    env.close()
+
+
 def test_replay_of_recorded_targets_reproduces_the_performance():
     env = LapsimEnv("tissue_division")
     policy = OraclePolicy(env, "S1", seed=2)

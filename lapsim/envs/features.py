@@ -41,10 +41,12 @@ the foot centre to its target), ``pin{k}_held`` (0/1), ``pin{k}_placed`` (0/1: u
 face, within ``place_radius``, as the task's check); then ``tool_to_next_pin`` (m).
 
 **running_suture** (3 stages: the needle passed suture points 0, 1, 2 in order). Shaping toward the
-next point ``c``: 0.2 if a tool holds the needle, + 0.4 closeness of the needle tip to entry ``c``,
-+ 0.4 if the tip is inside the pad having gone in through entry ``c``. Features: ``tip_to_entry``,
-``tip_to_exit`` (m, to the next point's sites; 0 when all are passed), ``passes`` (count),
-``right_holds_needle``, ``left_holds_needle``, ``tip_inside`` (0/1).
+next point ``c``: while no tool holds the needle, 0.3 closeness of the nearer jaw gap to the needle's
+grip site (so that reaching for the needle already pays); once a tool holds it, 0.3 + 0.3 closeness of
+the needle tip to entry ``c`` (reach 0.1 m) + 0.39 if the tip is inside the pad having gone in through
+entry ``c``. Features: ``tip_to_entry``, ``tip_to_exit`` (m, to the next point's sites; 0 when all are
+passed), ``passes`` (count), ``right_holds_needle``, ``left_holds_needle``, ``tip_inside`` (0/1),
+``jaw_to_needle`` (m, the nearer jaw gap to the needle's grip site).
 """
 
 from __future__ import annotations
@@ -360,7 +362,8 @@ class PinTransferProgress(TaskProgress):
 
 
 class RunningSutureProgress(TaskProgress):
-    feature_names = ("tip_to_entry", "tip_to_exit", "passes", "right_holds_needle", "left_holds_needle", "tip_inside")
+    feature_names = ("tip_to_entry", "tip_to_exit", "passes", "right_holds_needle", "left_holds_needle", "tip_inside",
+                     "jaw_to_needle")
     n_milestones = 3
 
     def __init__(self, task, scene: Scene):
@@ -372,9 +375,11 @@ class RunningSutureProgress(TaskProgress):
         self.n_milestones = self.n_points
         self.right = _proxy(scene, GraspProxy, t.get("right_arm", scene.arms[0]))
         self.left = _proxy(scene, GraspProxy, t.get("left_arm", scene.arms[-1]))
+        self.jaw_gaps = [_id(scene, mujoco.mjtObj.mjOBJ_SITE, f"{arm}/grasp") for arm in scene.arms]
+        self.needle_grip = _id(scene, mujoco.mjtObj.mjOBJ_SITE, t["needle"]["grasp_site"])
 
     def bounds(self):
-        return ([0.0, 0.0, 0.0, 0.0, 0.0, 0.0], [MAX_DISTANCE, MAX_DISTANCE, 16.0, 1.0, 1.0, 1.0])
+        return ([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0], [MAX_DISTANCE, MAX_DISTANCE, 16.0, 1.0, 1.0, 1.0, MAX_DISTANCE])
 
     def _passes(self) -> int:
         c = 0
@@ -393,13 +398,18 @@ class RunningSutureProgress(TaskProgress):
         self.possible = c >= self.n_points
         tip = d.site_xpos[self.tip]
         rh, lh = self.right.held is not None, self.left.held is not None
+        grip = d.site_xpos[self.needle_grip]
+        to_needle = min(float(np.linalg.norm(d.site_xpos[g] - grip)) for g in self.jaw_gaps)
         if c >= self.n_points:
-            return [0.0, 0.0, float(c), float(rh), float(lh), 0.0], c, float(c)
+            return [0.0, 0.0, float(c), float(rh), float(lh), 0.0, to_needle], c, float(c)
         to_entry = float(np.linalg.norm(tip - self.detector.entry[c]))
         to_exit = float(np.linalg.norm(tip - self.detector.exit[c]))
         inside = self.detector.inside == c
-        partial = 0.2 * float(rh or lh) + 0.4 * closeness(to_entry, 0.05) + 0.4 * float(inside)
-        feats = [to_entry, to_exit, float(c), float(rh), float(lh), float(inside)]
+        if rh or lh:
+            partial = 0.3 + 0.3 * closeness(to_entry, 0.1) + 0.39 * float(inside)
+        else:
+            partial = 0.3 * closeness(to_needle)
+        feats = [to_entry, to_exit, float(c), float(rh), float(lh), float(inside), to_needle]
         return feats, c, c + min(partial, 0.99)
 
 
