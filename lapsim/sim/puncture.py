@@ -63,6 +63,7 @@ Friction at the holes
 
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass, field
 
@@ -83,8 +84,9 @@ HOLE_FRICTION = 0.2  # thread-tissue friction coefficient at a hole (braided sut
 HOLE_GRIP = 0.01  # N: the tissue's squeeze on a slack thread, per hole
 HIDDEN_GROUP = 5  # the tendon group the thread's inactive stages and the friction tendons are in (not drawn)
 WITHDRAW_MARGIN = 0.001  # m of arc: withdrawn when the entry hole is this far ahead of the tip
-_EQ = mujoco.mjtConstraint.mjCNSTR_EQUALITY
-_TLIM = mujoco.mjtConstraint.mjCNSTR_LIMIT_TENDON
+# plain ints: comparing a Python int with a pybind enum costs ~1 us, per constraint row
+_EQ = int(mujoco.mjtConstraint.mjCNSTR_EQUALITY)
+_TLIM = int(mujoco.mjtConstraint.mjCNSTR_LIMIT_TENDON)
 
 
 def _id(model, kind, name):
@@ -215,7 +217,12 @@ class SutureProxy:
 
     # ----------------------------------------------------------------- geometry
     def _local(self, data, body: int, p: np.ndarray) -> np.ndarray:
-        return data.xmat[body].reshape(3, 3).T @ (p - data.xpos[body])
+        """World point ``p`` in ``body``'s frame (written out: 3x3 numpy products cost more here)."""
+        r = data.xmat[body].tolist()  # row-major
+        x0, x1, x2 = data.xpos[body].tolist()
+        d0, d1, d2 = float(p[0]) - x0, float(p[1]) - x1, float(p[2]) - x2
+        return np.array([r[0] * d0 + r[3] * d1 + r[6] * d2, r[1] * d0 + r[4] * d1 + r[7] * d2,
+                         r[2] * d0 + r[5] * d1 + r[8] * d2])
 
     def _needle_angle(self, data, p: np.ndarray) -> float:
         """Angle of world point ``p`` about the needle's axis, in (arc/2 - pi, arc/2 + pi]: in [0, arc]
@@ -274,17 +281,25 @@ class SutureProxy:
     @staticmethod
     def _efc_rows(data, kind: int, obj_ids) -> dict[int, list[float]]:
         """The constraint forces of the rows of type ``kind`` belonging to the objects ``obj_ids``, as
-        {id: [force, ...]}. MuJoCo orders the rows equality (``ne``), friction (``nf``), limits (``nl``),
-        contacts: only the block of ``kind`` is read, in plain Python (a numpy mask costs more here)."""
-        if kind == _EQ:
-            lo, hi = 0, int(data.ne)
-        else:  # a limit
-            lo = int(data.ne) + int(data.nf)
-            hi = lo + int(data.nl)
-        want = set(obj_ids)
+        {id: [force, ...]}. MuJoCo orders the rows equality (``ne``, by equality id), friction
+        (``nf``), limits (``nl``), contacts: only the block of ``kind`` is read, in plain Python."""
         out: dict[int, list[float]] = {}
+        if kind == _EQ:
+            ne = int(data.ne)
+            if ne == 0:
+                return out
+            ids, force = data.efc_id[:ne].tolist(), data.efc_force[:ne].tolist()
+            for i in obj_ids:  # the ids ascend through the block
+                a = bisect.bisect_left(ids, i)
+                b = bisect.bisect_right(ids, i, a)
+                if b > a:
+                    out[i] = force[a:b]
+            return out
+        lo = int(data.ne) + int(data.nf)
+        hi = lo + int(data.nl)
         if hi <= lo:
             return out
+        want = set(obj_ids)
         types, ids, force = data.efc_type[lo:hi].tolist(), data.efc_id[lo:hi].tolist(), data.efc_force[lo:hi].tolist()
         for t, i, f in zip(types, ids, force):
             if t == kind and i in want:
@@ -444,7 +459,7 @@ class SutureProxy:
                     self._set_stage(model, 2 * i + 2)
                 ev.append(Event(t, "stitch_done", "", str(i)))
 
-    def _hole_friction(self, model, data) -> None:
+    def _hole_friction(self, model, data, tension: float) -> None:
         """Set each hole's friction from the thread's turn there and its tension (module docstring of
         :mod:`lapsim.sim.suture`); holes off the active path get none."""
         if not self.upto or self.stage == 0:
@@ -454,7 +469,6 @@ class SutureProxy:
             return
         self._friction_on = True
         model.tendon_frictionloss[self.upto] = 0.0
-        tension = self.tension(data)
         grip, mu = self.spec.hole_grip, self.spec.hole_friction
         sx, sy = data.site_xpos, data.xpos
         pts = [sy[self.start_bead], *(sx[h] for h in self.holes[:self.stage]), sy[self.end_bead]]
@@ -468,10 +482,11 @@ class SutureProxy:
             fl[self.upto[j]] = grip + mu * theta * tension
 
     def _thread(self, model, data) -> None:
-        self._hole_friction(model, data)
+        tension = self.tension(data) if self.stage and data.nl else 0.0  # once per step
+        self._hole_friction(model, data, tension)
         if self.stage and self.stage % 2 == 0:
             i = self.stage // 2 - 1
-            self.stitches[i].peak_tension = max(self.stitches[i].peak_tension, self.tension(data))
+            self.stitches[i].peak_tension = max(self.stitches[i].peak_tension, tension)
         if data.eq_active[self.swage_eq] or self.stage == 0:
             return
         # a free end leaves the last hole of its path once it has gone past it toward the previous point
