@@ -16,8 +16,9 @@ from lapsim.learn.base import Estimator
 from lapsim.learn.gmr import GMRModel
 from lapsim.learn.keypoints import KeypointModel
 from lapsim.learn.recognition import CompletionRecognizer
+from lapsim.learn.tpgmm import TPGMMModel
 
-ESTIMATORS = (GMRModel, KeypointModel, CompletionRecognizer, CurveAverager)
+ESTIMATORS = (GMRModel, KeypointModel, CompletionRecognizer, CurveAverager, TPGMMModel)
 
 
 def _curves(m=3, T=60, seed=0):
@@ -36,6 +37,18 @@ def _pairs(n=3, seed=1):
     return manual, automated
 
 
+def _frames(curves, seed=2):
+    """Two frames per curve: a rotation about the third axis and a shift; a scaling with a shift."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in curves:
+        a = rng.uniform(-1, 1)
+        c, s = np.cos(a), np.sin(a)
+        out.append(([np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]), np.diag(rng.uniform(0.5, 2.0, 3))],
+                    [rng.normal(0, 0.1, 3), rng.normal(0, 0.1, 3)]))
+    return out
+
+
 def _fitted(cls):
     if cls is GMRModel:
         return GMRModel(primitives="kmeans", n_components=3).fit(_curves(), rate=10.0)
@@ -43,6 +56,8 @@ def _fitted(cls):
         return KeypointModel(n_keypoint_clusters=4, n_symbols=8, rate=20.0).fit(_curves(T=80))
     if cls is CompletionRecognizer:
         return CompletionRecognizer(n_states_manual=2, n_states_auto=2, n_iter=2, rate=20.0).fit(*_pairs())
+    if cls is TPGMMModel:
+        return TPGMMModel(n_components=3).fit(_curves(), _frames(_curves()), frame_names=["a", "b"])
     return CurveAverager(rate=20.0).fit(_curves())
 
 
@@ -51,6 +66,8 @@ def _predictions(model):
         return model.predict()
     if isinstance(model, KeypointModel):
         return model.generalized_trajectory_, model.symbols(_curves(1, T=70, seed=5)[0])
+    if isinstance(model, TPGMMModel):
+        return model.predict(_frames([0], seed=9)[0])
     if isinstance(model, CompletionRecognizer):
         return (model.theta(np.concatenate(_pairs(1, seed=7)[0] + _pairs(1, seed=7)[1])),)
     return (model.execute(np.array([0.1, 0.2, 0.3])),)
@@ -101,6 +118,7 @@ BAD = {
     KeypointModel: ("n_symbols", 1),
     CompletionRecognizer: ("beta", 1.0),
     CurveAverager: ("max_iter", 0),
+    TPGMMModel: ("n_components", 0),
 }
 
 
@@ -117,6 +135,8 @@ def test_bad_parameter_is_refused_at_fit_naming_it(cls):
             model.fit(_curves(T=80))
         elif cls is CompletionRecognizer:
             model.set_params(rate=20.0).fit(*_pairs())
+        elif cls is TPGMMModel:
+            model.fit(_curves(), _frames(_curves()))
         else:
             model.fit(_curves())
     assert good.__sklearn_is_fitted__()
