@@ -174,6 +174,23 @@ def test_time_gmr_equals_the_gmr_of_the_gmr_module():
         np.testing.assert_allclose(a[1], b[1], atol=1e-12)
 
 
+def test_component_fusion_is_the_joint_product_followed_by_gmr():
+    """With one component, predict's fusion (the per-frame conditionals on t multiplied) equals the GMR of
+    the product of the joint Gaussians (world_mixture), mean and covariance; with one identity frame it is
+    the plain GMR of the fitted mixture (gmr.gmr_predict)."""
+    demos, F = _reaches(M=5, seed=2)
+    A, b = _frames(np.random.default_rng(11))
+    one = TPGMMModel(n_components=1).fit(demos, F)
+    pi, mu, S = one.world_mixture((A, b))
+    for u, v in zip(one.predict((A, b)), gmr_predict(pi, mu, S, one.t_)):
+        np.testing.assert_allclose(u, v, rtol=1e-9, atol=1e-15)
+    ident = [([np.eye(3)], [np.zeros(3)]) for _ in demos]
+    flat = TPGMMModel(n_components=4).fit(demos, ident)
+    ref = gmr_predict(flat.priors_, flat.means_[:, 0], flat.covariances_[:, 0], flat.t_)
+    for u, v in zip(flat.predict(ident[0]), ref):
+        np.testing.assert_allclose(u, v, rtol=1e-9, atol=1e-15)
+
+
 # ------------------------------------------------------------------------------------------------ (c), (d)
 def _curves(M=4, seed=0):
     rng = np.random.default_rng(seed)
