@@ -24,6 +24,7 @@ _EXPORTS = {
     "KeypointModel": "lapsim.learn.keypoints",
     "CompletionRecognizer": "lapsim.learn.recognition",
     "CurveAverager": "lapsim.learn.averaging",
+    "TaskModel": "lapsim.learn.task_model",
     "TPGMMModel": "lapsim.learn.tpgmm",
     "execute_relative": "lapsim.learn.averaging",
     "AdaptiveMeanShift": "lapsim.learn.meanshift",

@@ -39,6 +39,7 @@ MODEL_KINDS: dict[str, tuple[str, str]] = {
     "keypoints": ("lapsim.learn.keypoints", "KeypointModel"),
     "curve_average": ("lapsim.learn.averaging", "CurveAverager"),
     "completion_recognizer": ("lapsim.learn.recognition", "CompletionRecognizer"),
+    "task_model": ("lapsim.learn.task_model", "TaskModel"),
     "tpgmm": ("lapsim.learn.tpgmm", "TPGMMModel"),
 }
 

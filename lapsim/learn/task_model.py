@@ -1,0 +1,187 @@
+"""A whole task in one model file: :class:`TaskModel`, the bundle of the part models that together cover
+every arm (and, for averaged motions, every subtask) of a task.
+
+``lapsim learn DEMOS --method {gmr,keypoints,average}`` writes one by default: one GMR per arm, one key-point
+model per arm, or one curve average per subtask and arm. Each part is an ordinary estimator
+(:class:`~lapsim.learn.gmr.GMRModel`, :class:`~lapsim.learn.keypoints.KeypointModel`,
+:class:`~lapsim.learn.averaging.CurveAverager`) with the arm and subtask it covers, and optionally the jaw
+profile (rad, one value per sample of the part's trajectory) that a replay drives with it, taken from the
+demonstration set when the bundle was learned (an averaged motion or a tip-space key-point trajectory
+carries no jaw of its own).
+
+File format (one plain ``.npz``, written through :mod:`lapsim.learn._persist`, kind ``"task_model"``; nothing
+pickled):
+
+- part ``i``'s own arrays (exactly those its own ``save`` writes) under the names ``p{i}.{field}``, and its jaw
+  profile, when it has one, as ``jaw{i}``;
+- the JSON header's meta: ``task``, ``robot``, ``rate``, ``method``, ``arms`` and ``subtasks`` (the set's
+  names) the bundle was learned for, and ``parts``: one entry per part, ``{"arm", "subtask"
+  (index or null: the whole demonstration), "kind" (the part's model kind), "jaw" (true/false), "meta" (the
+  part's own header meta)}``.
+
+Loading (:func:`lapsim.learn.load` or :meth:`TaskModel.load`) rebuilds every part through its class's own
+reader, so each part's content goes through :func:`~lapsim.learn._persist.check_model_content` as a single
+model file would; a part that cannot be read is refused naming the file and the part.
+"""
+
+from __future__ import annotations
+
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, ClassVar, Sequence
+
+import numpy as np
+
+from lapsim.errors import LapsimError
+from lapsim.io import json_ready
+from lapsim.learn._persist import load_model, save_model
+
+__all__ = ["TaskModel", "TaskPart", "PART_KINDS"]
+
+#: the model kinds a bundle's parts may have
+PART_KINDS = ("gmr", "keypoints", "curve_average")
+_MAX_PARTS = 512
+
+
+@dataclass
+class TaskPart:
+    """One part of a :class:`TaskModel`: the fitted ``model``, the ``arm`` it drives, the ``subtask`` it covers
+    (None: the whole demonstration) and the ``jaw`` profile (T,) rad a replay drives with it (or None)."""
+
+    model: Any
+    arm: str
+    subtask: int | None = None
+    jaw: np.ndarray | None = None
+
+    @property
+    def label(self) -> str:
+        return f"arm {self.arm}" + ("" if self.subtask is None else f", subtask {self.subtask}")
+
+
+class TaskModel:
+    """The models of every arm (and subtask) of a task in one file (see the module docstring)."""
+
+    model_kind: ClassVar[str] = "task_model"
+
+    def __init__(self, parts: Sequence[TaskPart] = (), *, task: str | None = None, robot: str | None = None,
+                 rate: float | None = None, method: str | None = None, arms: Sequence[str] = (),
+                 subtasks: Sequence[str] = ()):
+        self.parts = list(parts)
+        self.task, self.robot, self.rate, self.method = task, robot, rate, method
+        self.arms, self.subtasks = list(arms), list(subtasks)
+        self.meta_: dict = {}
+
+    # -- what it covers
+    @property
+    def kinds(self) -> list[str]:
+        return sorted({type(p.model).model_kind for p in self.parts})
+
+    def covered(self) -> set[tuple[str, int | None]]:
+        """(arm, subtask) pairs the parts cover (subtask None: the whole demonstration)."""
+        return {(p.arm, p.subtask) for p in self.parts}
+
+    def __sklearn_is_fitted__(self) -> bool:
+        return bool(self.parts)
+
+    def _check_fitted(self) -> None:
+        if not self.parts:
+            raise LapsimError("TaskModel holds no parts; learn it with lapsim learn (or add fitted parts)")
+        seen = set()
+        for i, p in enumerate(self.parts):
+            kind = getattr(type(p.model), "model_kind", None)
+            if kind not in PART_KINDS:
+                raise LapsimError(f"TaskModel part {i}: a {type(p.model).__name__} cannot be a part (kinds: "
+                                  f"{', '.join(PART_KINDS)})")
+            p.model._check_fitted()
+            if (p.arm, p.subtask) in seen:
+                raise LapsimError(f"TaskModel part {i}: a second part for {p.label}")
+            seen.add((p.arm, p.subtask))
+
+    # -- persistence
+    def save(self, path: str | Path) -> Path:
+        """Write the bundle as one plain npz (each part's own arrays under ``p{i}.``, one JSON header)."""
+        self._check_fitted()
+        arrays: dict[str, np.ndarray] = {}
+        entries = []
+        with tempfile.TemporaryDirectory(prefix="lapsim_task_model_") as tmp:
+            for i, part in enumerate(self.parts):
+                part_file = part.model.save(Path(tmp) / f"part{i}.npz")
+                part_arrays, part_meta, kind = load_model(part_file)
+                for name, a in part_arrays.items():
+                    arrays[f"p{i}.{name}"] = a
+                if part.jaw is not None:
+                    arrays[f"jaw{i}"] = np.asarray(part.jaw, dtype=np.float64).reshape(-1)
+                entries.append({"arm": str(part.arm), "subtask": None if part.subtask is None else int(part.subtask),
+                                "kind": kind, "jaw": part.jaw is not None, "meta": part_meta})
+        meta = {"task": self.task, "robot": self.robot, "rate": self.rate, "method": self.method,
+                "arms": list(self.arms), "subtasks": list(self.subtasks), "parts": entries}
+        return save_model(path, self.model_kind, arrays, json_ready(meta, nonfinite="raise", where="TaskModel"))
+
+    @classmethod
+    def load(cls, path: str | Path) -> "TaskModel":
+        arrays, meta, _ = load_model(path, cls.model_kind)
+        return cls._from_saved(arrays, meta, path)
+
+    @classmethod
+    def _from_saved(cls, arrays: dict[str, np.ndarray], meta: dict[str, Any], path) -> "TaskModel":
+        from lapsim.learn.base import _estimator_class
+
+        what = f"{path}: task_model"
+        entries = meta.get("parts")
+        if not isinstance(entries, list) or not entries:
+            raise LapsimError(f"{what}: field 'parts' must be a non-empty list")
+        if len(entries) > _MAX_PARTS:
+            raise LapsimError(f"{what}: field 'parts' lists {len(entries)} parts, over the {_MAX_PARTS} limit")
+        for key, kinds in (("task", str), ("robot", str), ("method", str)):
+            if meta.get(key) is not None and not isinstance(meta.get(key), kinds):
+                raise LapsimError(f"{what}: field {key!r} must be a string, got {meta.get(key)!r}")
+        rate = meta.get("rate")
+        if rate is not None and (isinstance(rate, bool) or not isinstance(rate, (int, float)) or not rate > 0
+                                 or not np.isfinite(rate)):
+            raise LapsimError(f"{what}: field 'rate' must be a positive number or null, got {rate!r}")
+        for key in ("arms", "subtasks"):
+            v = meta.get(key, [])
+            if not isinstance(v, list) or not all(isinstance(x, str) for x in v):
+                raise LapsimError(f"{what}: field {key!r} must be a list of names")
+        used = set()
+        parts = []
+        for i, e in enumerate(entries):
+            where = f"{what}: field 'parts' entry {i}"
+            if not isinstance(e, dict):
+                raise LapsimError(f"{where} must be a mapping")
+            arm, subtask, kind, part_meta = e.get("arm"), e.get("subtask"), e.get("kind"), e.get("meta")
+            if not isinstance(arm, str) or not arm:
+                raise LapsimError(f"{where}: 'arm' must be an arm name, got {arm!r}")
+            if subtask is not None and (isinstance(subtask, bool) or not isinstance(subtask, int) or subtask < 0):
+                raise LapsimError(f"{where}: 'subtask' must be a subtask index >= 0 or null, got {subtask!r}")
+            if kind not in PART_KINDS:
+                raise LapsimError(f"{where}: 'kind' is {kind!r}; a part is one of {', '.join(PART_KINDS)}")
+            if not isinstance(part_meta, dict):
+                raise LapsimError(f"{where}: 'meta' must be a mapping")
+            if not isinstance(e.get("jaw", False), bool):
+                raise LapsimError(f"{where}: 'jaw' must be true or false")
+            prefix = f"p{i}."
+            own = {k[len(prefix):]: a for k, a in arrays.items() if k.startswith(prefix)}
+            used.update(prefix + k for k in own)
+            label = f"{path}: part {i} (arm {arm}" + ("" if subtask is None else f", subtask {subtask}") + ")"
+            model = _estimator_class(kind, path)._from_saved(own, part_meta, label)
+            jaw = None
+            if e.get("jaw"):
+                jaw = arrays.get(f"jaw{i}")
+                used.add(f"jaw{i}")
+                if jaw is None:
+                    raise LapsimError(f"{what}: field 'jaw{i}' is missing (part {i} says it has a jaw profile)")
+                if jaw.ndim != 1 or jaw.size < 1 or jaw.dtype.kind not in "iuf" or not np.all(np.isfinite(jaw)):
+                    raise LapsimError(f"{what}: field 'jaw{i}' must be a 1-D array of finite jaw angles")
+                jaw = jaw.astype(np.float64)
+            if any((p.arm, p.subtask) == (arm, subtask) for p in parts):
+                raise LapsimError(f"{where}: a second part for arm {arm!r}, subtask {subtask!r}")
+            parts.append(TaskPart(model=model, arm=arm, subtask=subtask, jaw=jaw))
+        unused = sorted(set(arrays) - used)
+        if unused:
+            raise LapsimError(f"{what}: field {unused[0]!r} belongs to no part listed in field 'parts'")
+        out = cls(parts, task=meta.get("task"), robot=meta.get("robot"), rate=rate, method=meta.get("method"),
+                  arms=meta.get("arms", []), subtasks=meta.get("subtasks", []))
+        out.meta_ = meta
+        return out
