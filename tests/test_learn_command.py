@@ -62,7 +62,8 @@ def csv_with_stdlib(path: Path):
 @pytest.fixture(scope="module")
 def gmr_run(demoset, tmp_path_factory):
     out = tmp_path_factory.mktemp("gmr")
-    rep = learn(demoset, "gmr", out / "model.npz", figures=out / "figs", trajectory_csv=out / "traj.csv", seed=3)
+    rep = learn(demoset, "gmr", out / "model.npz", arm="all", figures=out / "figs", trajectory_csv=out / "traj.csv",
+                seed=3)  # every arm in one model (without --arm: the whole-task model, tests/test_task_models.py)
     return out, rep
 
 
@@ -278,8 +279,8 @@ def test_wrong_robot_set_for_recognizer(tmp_path, sentinel):
     ds = write_synthetic_set(tmp_path / "no_auto", n=3, automatable=(False, False, False))
     with pytest.raises(LapsimError, match="robot 'laptrainer'.*needs a manual subtask followed by an automatable"):
         learn(ds, "recognizer", sentinel)
-    with pytest.raises(LapsimError, match="needs an automatable subtask"):
-        learn(ds, "average", sentinel)
+    with pytest.raises(LapsimError, match="needs an automatable subtask"):  # the one-arm form's default subtask
+        learn(ds, "average", sentinel, arm="left")
     assert _unchanged(sentinel)
 
 

@@ -2,10 +2,15 @@
 demonstration set, write it (plain data, each estimator's ``save``), a JSON report, PNG figures on request
 and the generalized trajectory as CSV on request.
 
+Without ``--arm`` and ``--subtask``, ``gmr``, ``keypoints`` and ``average`` write ONE whole-task model file
+(:class:`lapsim.learn.task_model.TaskModel`: one GMR or key-point model per arm, one average per subtask and
+arm; :mod:`lapsim.commands.learn_task`) that ``lapsim replay MODEL --scene S`` plays. With ``--arm`` or
+``--subtask`` each writes the single model described below (``--arm all``: gmr of every arm in one model).
+
 Methods and what they read:
 
 - ``gmr`` (:class:`lapsim.learn.gmr.GMRModel`): the joints (``--space joint``, default) or the tool-tip
-  positions (``--space tip``) of one arm (``--arm``) or of every arm together (default); the report gives K,
+  positions (``--space tip``) of one arm (``--arm``) or of every arm together (``--arm all``); the report gives K,
   h0, the bandwidth range and the RMS error of Eq. 14 per instrument (rotational joints in degrees,
   translations in mm) against the DTW-aligned demonstrations;
 - ``keypoints`` (:class:`lapsim.learn.keypoints.KeypointModel`): the 6-D tool-tip pose (``--space tip``,
@@ -65,8 +70,9 @@ def add_learn_arguments(parser: argparse.ArgumentParser) -> None:
                         help="gmr/keypoints: skip the PCA (gmr: the paper's Table 2 baseline; keypoints: the "
                              "earlier method the key-point paper compares with)")
     parser.add_argument("--arm", default=None,
-                        help="which arm (default: gmr every arm together; keypoints/average the first arm; "
-                             "recognizer every arm)")
+                        help="which arm: one model of that arm (gmr/keypoints/average); 'all': gmr every arm in "
+                             "one model; without --arm and --subtask gmr/keypoints/average write one whole-task "
+                             "model covering every arm (average: and every subtask); recognizer: every arm")
     parser.add_argument("--space", choices=("joint", "tip"), default=None,
                         help="gmr/keypoints: joint angles and translations, or the tool-tip pose (default: gmr "
                              "joint, keypoints tip)")
@@ -127,7 +133,11 @@ def summary_lines(rep: dict) -> list[str]:
     out = [f"{rep['outputs']['model']}: {rep['method']} model of {rep['inputs']['n_demos']} demonstrations "
            f"({rep['inputs']['task']}, {rep['inputs']['robot']}) in {rep['timings_s']['total']:.2f} s"]
     m = rep["method"]
-    if m == "gmr":
+    if rep.get("form") == "task_model":
+        from lapsim.commands.learn_task import task_summary_lines
+
+        out.extend(task_summary_lines(rep))
+    elif m == "gmr":
         out.append(f"  K = {rep['K']} primitives ({rep['primitives']}, PCA {'on' if rep['pca'] else 'off'}), "
                    f"h0 = {rep['h0']:.4g}")
         for arm, r in rep["rms"]["per_instrument"].items():
@@ -287,7 +297,12 @@ def resolve_subtask(ds, subtask) -> int | None:
     return k
 
 
-def _check_arm(ds, arm: str | None) -> None:
+def _check_arm(ds, arm: str | None, method: str = "gmr") -> None:
+    if arm == "all":
+        if method not in ("gmr", "recognizer"):
+            raise LapsimError(f"--arm all applies to --method gmr or recognizer; --method {method} fits one arm "
+                              "(leave --arm out for a whole-task model of every arm)")
+        return
     if arm is not None and arm not in ds.arms:
         raise LapsimError(f"{ds.path}: unknown arm {arm!r}; the set's robot {ds.robot!r} has arms "
                           f"{', '.join(ds.arms)}")
@@ -376,6 +391,9 @@ def learn(demos, method: str, out, *, primitives: str | None = None, pca: bool =
         raise LapsimError("--trajectory-csv: a recognizer has no generalized trajectory to export")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2**32:
         raise LapsimError(f"--seed must be an integer in [0, 2**32), got {seed!r}")
+    from lapsim.commands.learn_task import TASK_METHODS, fit_task_model, part_csv_paths
+
+    bundle = method in TASK_METHODS and arm is None and subtask is None  # the default: the whole task
 
     out = Path(out)
     report_path = Path(report) if report is not None else out.with_name(
@@ -388,7 +406,8 @@ def learn(demos, method: str, out, *, primitives: str | None = None, pca: bool =
     timings["load"] = time.perf_counter() - t0
     protected = {Path(ds.path).resolve() / "manifest.json"} | {
         (Path(ds.path) / f["name"]).resolve() for f in ds.manifest.get("files", [])}
-    paths = [(out, "model"), (report_path, "report")] + ([(csv_path, "trajectory CSV")] if csv_path else [])
+    csv_paths = ([] if csv_path is None else part_csv_paths(csv_path, ds, method) if bundle else [csv_path])
+    paths = [(out, "model"), (report_path, "report")] + [(p, "trajectory CSV") for p in csv_paths]
     seen: dict[Path, str] = {}
     for p, what in paths:
         _check_output_file(p, what, protected)
@@ -398,7 +417,7 @@ def learn(demos, method: str, out, *, primitives: str | None = None, pca: bool =
         seen[key] = what
     if fig_dir is not None:
         _check_output_dir(fig_dir)
-    _check_arm(ds, arm)
+    _check_arm(ds, arm, method)
     k = resolve_subtask(ds, subtask)
 
     inputs = {"demos": str(ds.path), "task": ds.task, "robot": ds.robot, "rate_hz": ds.rate, "n_demos": len(ds),
@@ -408,15 +427,19 @@ def learn(demos, method: str, out, *, primitives: str | None = None, pca: bool =
     rep: dict[str, Any] = {"schema_version": REPORT_SCHEMA, "kind": "lapsim.learn.report", "method": method,
                            "inputs": inputs}
     pngs: dict[str, bytes] = {}
-    csv_payload = None
+    csv_payloads: list[tuple[Path, bytes]] = []
 
     fit = {"gmr": _learn_gmr, "keypoints": _learn_keypoints, "average": _learn_average,
            "recognizer": _learn_recognizer}[method]
-    model, extra, csv_data, figs = fit(ds, k, arm=arm, space=space, primitives=primitives, pca=pca, seed=seed,
-                                       timings=timings, want_figures=fig_dir is not None, params=dict(params or {}))
+    kw = dict(space=space, primitives=primitives, pca=pca, seed=seed, timings=timings,
+              want_figures=fig_dir is not None, params=dict(params or {}))
+    if bundle:
+        model, extra, csv_data, figs = fit_task_model(ds, method, fit, **kw)
+    else:
+        model, extra, csv_data, figs = fit(ds, k, arm=arm, **kw)
     rep.update(extra)
-    if csv_path is not None and csv_data is not None:
-        csv_payload = csv_bytes(*csv_data)
+    if csv_path is not None and csv_data is not None:  # a bundle: one CSV per part
+        csv_payloads = [(p, csv_bytes(*d)) for p, d in zip(csv_paths, csv_data if bundle else [csv_data])]
     pngs.update(figs)
 
     t0 = time.perf_counter()
@@ -429,10 +452,11 @@ def learn(demos, method: str, out, *, primitives: str | None = None, pca: bool =
             for name, payload in pngs.items():
                 staged.add_bytes(fig_dir / name, payload)
                 fig_paths.append(str(fig_dir / name))
-        if csv_payload is not None:
-            staged.add_bytes(csv_path, csv_payload)
+        for p, payload in csv_payloads:
+            staged.add_bytes(p, payload)
         rep["outputs"] = {"model": str(out), "report": str(report_path),
-                          "trajectory_csv": str(csv_path) if csv_path else None, "figures": fig_paths}
+                          "trajectory_csv": ([str(p) for p in csv_paths] if bundle else str(csv_path)) if csv_path
+                          else None, "figures": fig_paths}
         timings["write"] = time.perf_counter() - t0
         timings["total"] = time.perf_counter() - t_start
         rep["timings_s"] = dict(timings)
@@ -450,7 +474,7 @@ def _learn_gmr(ds, k, *, arm, space, primitives, pca, seed, timings, want_figure
     space = space or "joint"
     if k is not None:
         ds = restrict_to_subtask(ds, k)
-    arms = [arm] if arm is not None else list(ds.arms)
+    arms = list(ds.arms) if arm in (None, "all") else [arm]
     arrays, labels, times, names, units = gmr_inputs(ds, arms, space)
     t0 = time.perf_counter()
     model = _with_params(GMRModel(primitives=primitives or "adaptive", pca=pca, random_state=int(seed)), params)
@@ -599,7 +623,7 @@ def _learn_recognizer(ds, k, *, arm, space, primitives, pca, seed, timings, want
     if k is not None and (auto[k] or k + 1 >= len(auto) or not auto[k + 1]):
         raise LapsimError(f"{ds.path}: --subtask {k} ({ds.subtasks[k]!r}) must be a manual subtask followed by an "
                           "automatable one (manifest field 'automatable')")
-    arms = [arm] if arm is not None else None
+    arms = [arm] if arm not in (None, "all") else None
     t0 = time.perf_counter()
     model = _with_params(CompletionRecognizer(subtask=k, arms=arms, random_state=int(seed)), params).fit_demoset(ds)
     timings["fit"] = time.perf_counter() - t0

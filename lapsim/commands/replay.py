@@ -1,5 +1,6 @@
 """``lapsim replay MODEL [MODEL ...] --scene S``: the learned trajectory on the nominal scene and on ``--n``
-perturbed ones, a printed table and a JSON report (and, with ``--rrd``, a Rerun recording of the nominal
+perturbed ones (the models must cover every arm, and for averaged motions every subtask, of the task: a
+whole-task model from ``lapsim learn`` does), a printed table and a JSON report (and, with ``--rrd``, a Rerun recording of the nominal
 replay)."""
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from lapsim.io import check_output_path
 from lapsim.replay import (
     ReplayResult, format_table, load_models, make_plan, replay, replay_many, resolve_task, write_report,
 )
+from lapsim.replay.sources import check_covers_task
 
 __all__ = ["add_replay_arguments", "run_replay", "write_rrd", "format_table", "write_report"]
 
@@ -34,8 +36,8 @@ def write_rrd(path: str | os.PathLike, result: ReplayResult, name: str = "replay
 def add_replay_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """The arguments of ``lapsim replay`` (the lead adds the subparser; :func:`run_replay` handles it)."""
     parser.add_argument("models", nargs="+", metavar="MODEL",
-                        help="model files (.npz): one GMR per instrument, key points, or one averaged motion per "
-                             "subtask and arm")
+                        help="model files (.npz): a whole-task model (lapsim learn without --arm/--subtask), or "
+                             "one GMR or key-point model per instrument, or one averaged motion per subtask and arm")
     parser.add_argument("--scene", required=True, metavar="S",
                         help="the task's scene (e.g. laptrainer_tissue_division) or the task name")
     parser.add_argument("--n", type=int, default=20, metavar="N",
@@ -80,6 +82,7 @@ def run_replay(args: argparse.Namespace) -> int:
         check_output(Path(args.rrd))
     task = resolve_task(args.scene)
     models = load_models(args.models)
+    check_covers_task(models, task)  # a partial model would replay to 0 % success: say what it lacks
     demoset = load_set(args.demos) if args.demos else None
     plan = make_plan(models, demoset=demoset, relative=args.relative)
     kw = {"demoset": demoset, "relative": args.relative, "on_unreachable": args.on_unreachable}

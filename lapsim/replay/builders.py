@@ -23,7 +23,8 @@ from lapsim.replay.plan import CONTROL_RATE, CartesianSegment, JointSegment, Pla
 from lapsim.replay.sources import unwrap
 
 __all__ = ["make_plan", "plan_from_gmr", "plan_from_keypoints", "plan_from_averages", "plan_from_demo",
-           "mean_jaw_profile"]
+           "plan_from_task_model", "task_model_items", "mean_jaw_profile"]
+
 
 def _origin(obj: Any, meta: Mapping | None) -> dict[str, str | None]:
     """Robot and task a model was learned for, where the model or its file's header says it."""
@@ -81,7 +82,9 @@ def _split_names(names: Sequence[str], where: str) -> tuple[str, list[str]]:
         arms.add(a)
         joints.append(j)
     if len(arms) != 1:
-        raise LapsimError(f"{where}: its dimensions span arms {sorted(arms)}; fit one model per instrument")
+        raise LapsimError(f"{where}: its dimensions span arms {sorted(arms)}; replay plays one model per "
+                          "instrument: learn one per arm (lapsim learn DEMOS --method M --arm A), or the whole-task "
+                          "model that holds one per arm (lapsim learn DEMOS --method M, without --arm)")
     return arms.pop(), joints
 
 
@@ -160,12 +163,13 @@ def _resample_rows(a: np.ndarray, n: int) -> np.ndarray:
 
 
 def plan_from_averages(models: Sequence[Any], demoset=None, *, relative: bool = False,
-                       rate: float | None = None) -> Plan:
+                       rate: float | None = None, jaws: Mapping | None = None) -> Plan:
     """Averaged Cartesian motions (CurveAverager, one per subtask and arm), chained in subtask order.
 
     ``relative=False`` plays each average where it was demonstrated (task frame); ``True`` plays its
     normalised motion from the tool-tip pose at the moment the subtask starts (Eq. 4). The jaw of every
-    segment is the set's mean jaw over the subtask (:func:`mean_jaw_profile`); without ``demoset`` it holds.
+    segment is the set's mean jaw over the subtask (:func:`mean_jaw_profile`); without ``demoset`` it is
+    ``jaws[(arm, subtask)]`` where given (a whole-task model's stored profile, resampled), else it holds.
     """
     from lapsim.learn.averaging import CurveAverager
 
@@ -212,9 +216,16 @@ def plan_from_averages(models: Sequence[Any], demoset=None, *, relative: bool = 
             curve = _resample_rows(np.asarray(m.normalized_ if relative else m.average_, dtype=np.float64), tau)
             pos[arm] = curve[:, :3]
             quat[arm] = curve[:, 3:7] if curve.shape[1] == 7 else None
-            jaw[arm] = mean_jaw_profile(demoset, arm, k, tau) if demoset is not None else None
+            stored = (jaws or {}).get((arm, k))
+            if demoset is not None:
+                jaw[arm] = mean_jaw_profile(demoset, arm, k, tau)
+            elif stored is not None:
+                jaw[arm] = _resample_rows(np.asarray(stored, dtype=np.float64).reshape(-1, 1), tau)[:, 0]
+            else:
+                jaw[arm] = None
         label_name = names[k] if k < len(names) else f"subtask {k}"
-        source = f"mean jaw of the set over subtask {k} (time-normalised)" if demoset is not None else "held"
+        source = f"mean jaw of the set over subtask {k} (time-normalised)" if demoset is not None else (
+            "the model's stored mean jaw of the set" if any(j is not None for j in jaw.values()) else "held")
         segments.append(CartesianSegment(t=np.arange(tau) / r, pos=pos, quat=quat, jaw=jaw, relative=relative,
                                          label=k, name=f"{k}: {label_name}", jaw_source=source))
     robot = robot or _robot_of_arms(a for g in by_subtask.values() for a in g)
@@ -223,7 +234,7 @@ def plan_from_averages(models: Sequence[Any], demoset=None, *, relative: bool = 
                             f"subtasks {sorted(by_subtask)}")
 
 
-def plan_from_keypoints(model: Any, demoset=None) -> Plan:
+def plan_from_keypoints(model: Any, demoset=None, *, jaw: np.ndarray | None = None) -> Plan:
     """A key-point generalized trajectory: joint space as it is; tip space (position + orientation) via IK,
     with the set's mean jaw over the whole demonstration (held without ``demoset``)."""
     from lapsim.learn.keypoints import KeypointModel
@@ -247,9 +258,16 @@ def plan_from_keypoints(model: Any, demoset=None) -> Plan:
     elif model.space_ == "tip":
         arm = str(model.arm_)
         pos, quat = model.generalized_pose()
-        jaw = {arm: mean_jaw_profile(demoset, arm, None, t.size)} if demoset is not None else {}
+        stored = jaw
+        if demoset is not None:
+            jaw, source = {arm: mean_jaw_profile(demoset, arm, None, t.size)}, "mean jaw of the set (time-normalised)"
+        elif stored is not None:
+            jaw = {arm: _resample_rows(np.asarray(stored, dtype=np.float64).reshape(-1, 1), t.size)[:, 0]}
+            source = "the model's stored mean jaw of the set"
+        else:
+            jaw, source = {}, "held"
         seg = CartesianSegment(t=t, pos={arm: pos}, quat={arm: quat}, jaw=jaw, name=f"key points, tip space ({arm})",
-                               jaw_source="mean jaw of the set (time-normalised)" if demoset is not None else "held")
+                               jaw_source=source)
     else:
         raise LapsimError(f"{where}: the key-point model was fitted on plain arrays (space {model.space_!r}); "
                           "replay needs one fitted on a demonstration set")
@@ -294,6 +312,10 @@ def make_plan(source: Any, *, demoset=None, relative: bool = False) -> Plan:
     items = list(source) if isinstance(source, (list, tuple)) else [source]
     if not items:
         raise LapsimError("replay: nothing to replay (no model given)")
+    if any(type(unwrap(it)[0]).__name__ == "TaskModel" for it in items):
+        if len(items) != 1:
+            raise LapsimError("replay: a whole-task model (task_model) is played on its own; give it alone")
+        return plan_from_task_model(items[0], demoset, relative=relative)
     kinds = set()
     for it in items:
         model = unwrap(it)[0]
@@ -305,25 +327,91 @@ def make_plan(source: Any, *, demoset=None, relative: bool = False) -> Plan:
     if kinds == {"KeypointModel"}:
         if len(items) == 1:
             return plan_from_keypoints(items[0], demoset)
-        plans = [plan_from_keypoints(it, demoset) for it in items]
-        arms = [p.arms[0] for p in plans]
-        if len(set(arms)) != len(arms):
-            raise LapsimError(f"replay: several key-point models for the same arm ({arms})")
-        kinds_seg = {type(p.segments[0]) for p in plans}
-        if kinds_seg == {JointSegment}:  # one per instrument: on a common time base
-            t_end = max(p.duration for p in plans)
-            t = np.arange(int(math.floor(t_end * CONTROL_RATE + 1e-9)) + 1) / CONTROL_RATE
-            q, joints = {}, {}
-            for p in plans:
-                s = p.segments[0]
-                arm = p.arms[0]
-                tq = np.clip(t, 0.0, s.duration)
-                q[arm] = np.stack([np.interp(tq, s.t, s.q[arm][:, j]) for j in range(s.q[arm].shape[1])], axis=1)
-                joints[arm] = s.joints[arm]
-            robot = next((p.robot for p in plans if p.robot), None)
-            task = next((p.task for p in plans if p.task), None)
-            return Plan([JointSegment(t=t, q=q, joints=joints, name="key points, joint space")], robot=robot,
-                        task=task, description="key-point generalized trajectories, joint space")
-        raise LapsimError("replay: several tip-space key-point models: replay them one at a time")
-    known = "GMRModel, CurveAverager, KeypointModel"
+        return _combine_keypoint_plans([plan_from_keypoints(it, demoset) for it in items])
+    known = "GMRModel, CurveAverager, KeypointModel, TaskModel"
     raise LapsimError(f"replay: cannot combine models of kinds {sorted(kinds)}; give models of one kind ({known})")
+
+
+def _on_time_base(t: np.ndarray, s_t: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """``values`` (T, n) on ``s_t`` resampled onto ``t``, holding the last value past its end."""
+    tq = np.clip(t, 0.0, float(s_t[-1]))
+    return np.stack([np.interp(tq, s_t, values[:, j]) for j in range(values.shape[1])], axis=1)
+
+
+def _combine_keypoint_plans(plans: Sequence[Plan]) -> Plan:
+    """Key-point plans of different arms on one 100 Hz time base (a shorter one holds its last target)."""
+    arms = [p.arms[0] for p in plans]
+    if len(set(arms)) != len(arms):
+        raise LapsimError(f"replay: several key-point models for the same arm ({arms})")
+    kinds_seg = {type(p.segments[0]) for p in plans}
+    if len(kinds_seg) != 1:
+        raise LapsimError("replay: key-point models of joint space and of tip space: give models of one space")
+    t_end = max(p.duration for p in plans)
+    t = np.arange(int(math.floor(t_end * CONTROL_RATE + 1e-9)) + 1) / CONTROL_RATE
+    robot = next((p.robot for p in plans if p.robot), None)
+    task = next((p.task for p in plans if p.task), None)
+    if kinds_seg == {CartesianSegment}:
+        pos, quat, jaw, sources = {}, {}, {}, set()
+        for p in plans:
+            s, arm = p.segments[0], p.arms[0]
+            pos[arm] = _on_time_base(t, s.t, s.pos[arm])
+            if s.quat.get(arm) is not None:  # linear interpolation of unit quaternions, one hemisphere, renormalised
+                q = np.array(s.quat[arm], dtype=np.float64)
+                for r in range(1, q.shape[0]):
+                    if np.dot(q[r], q[r - 1]) < 0:
+                        q[r] = -q[r]
+                quat[arm] = _on_time_base(t, s.t, q)
+            jaw[arm] = None if s.jaw.get(arm) is None else _on_time_base(t, s.t, s.jaw[arm][:, None])[:, 0]
+            sources.add(s.jaw_source)
+        seg = CartesianSegment(t=t, pos=pos, quat=quat, jaw=jaw, name="key points, tip space (" + ", ".join(arms) + ")",
+                               jaw_source="; ".join(sorted(sources)))
+        return Plan([seg], robot=robot, task=task, description="key-point generalized trajectories, tip space")
+    q, joints = {}, {}
+    for p in plans:
+        s, arm = p.segments[0], p.arms[0]
+        q[arm] = _on_time_base(t, s.t, s.q[arm])
+        joints[arm] = s.joints[arm]
+    return Plan([JointSegment(t=t, q=q, joints=joints, name="key points, joint space")], robot=robot, task=task,
+                description="key-point generalized trajectories, joint space")
+
+
+def task_model_items(source: Any) -> list:
+    """A whole-task model's parts as :class:`~lapsim.replay.sources.LoadedModel` items (each part's meta with
+    the bundle's robot and task), and their stored jaw profiles keyed by (arm, subtask)."""
+    from lapsim.replay.sources import LoadedModel
+
+    bundle, meta, where = unwrap(source)
+    bundle._check_fitted()
+    items, jaws = [], {}
+    for i, part in enumerate(bundle.parts):
+        part_meta = dict(getattr(part.model, "meta_", None) or {})
+        for key in ("robot", "task"):
+            if getattr(bundle, key, None):
+                part_meta[key] = getattr(bundle, key)
+        label = f"{where}: part {i} ({part.label})"
+        items.append(LoadedModel(label, type(part.model).model_kind, part.model, part_meta))
+        jaws[(part.arm, part.subtask)] = part.jaw
+    return items, jaws
+
+
+def plan_from_task_model(source: Any, demoset=None, *, relative: bool = False) -> Plan:
+    """A whole-task model (:class:`~lapsim.learn.task_model.TaskModel`): its GMR parts on one time base
+    (:func:`plan_from_gmr`), its key-point parts per arm on one time base, or its averages chained per
+    subtask through IK (:func:`plan_from_averages`); the jaw of the Cartesian parts is the profile stored in
+    the model (the set's mean jaw when it was learned), or ``demoset``'s when given."""
+    items, jaws = task_model_items(source)
+    kinds = {it.kind for it in items}
+    where = unwrap(source)[2]
+    if len(kinds) != 1:
+        raise LapsimError(f"{where}: the whole-task model mixes part kinds {sorted(kinds)}")
+    kind = kinds.pop()
+    if kind == "gmr":
+        plan = plan_from_gmr(items)
+    elif kind == "curve_average":
+        plan = plan_from_averages(items, demoset, relative=relative, jaws=jaws)
+    else:
+        parts = unwrap(source)[0].parts
+        plans = [plan_from_keypoints(it, demoset, jaw=part.jaw) for it, part in zip(items, parts)]
+        plan = plans[0] if len(plans) == 1 else _combine_keypoint_plans(plans)
+    plan.description = f"whole-task model {where}: {plan.description}"
+    return plan

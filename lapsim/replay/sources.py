@@ -9,7 +9,7 @@ from typing import Any, Iterable
 
 from lapsim.errors import LapsimError
 
-__all__ = ["LoadedModel", "load_models", "resolve_task", "unwrap"]
+__all__ = ["LoadedModel", "load_models", "resolve_task", "unwrap", "check_covers_task", "coverage_gaps"]
 
 
 @dataclass
@@ -22,7 +22,7 @@ class LoadedModel:
     meta: dict
 
 
-_TRAJECTORY_KINDS = ("gmr", "keypoints", "curve_average")
+_TRAJECTORY_KINDS = ("gmr", "keypoints", "curve_average", "task_model")
 
 
 def load_models(paths: Iterable[str | Path]) -> list[LoadedModel]:
@@ -37,8 +37,10 @@ def load_models(paths: Iterable[str | Path]) -> list[LoadedModel]:
         if not p.is_file():
             raise LapsimError(f"{p}: no such model file")
         model = load(p)
-        check_model_robot(model, p, known_robots())
         kind = type(model).model_kind
+        for i, part in enumerate(getattr(model, "parts", None) or [model]):
+            check_model_robot(part.model if kind == "task_model" else part,
+                              f"{p}: part {i}" if kind == "task_model" else p, known_robots())
         if kind not in _TRAJECTORY_KINDS:
             raise LapsimError(f"{p}: field 'kind' is {kind!r}; replay plays trajectory models "
                               f"({', '.join(_TRAJECTORY_KINDS)})")
@@ -80,3 +82,64 @@ def resolve_task(name_or_task: Any):
     scenes = [get_task(n).scene_name for n in task_names()]
     raise LapsimError(f"unknown scene {name_or_task!r} for replay; task scenes: {', '.join(scenes)} "
                       f"(or the task names {', '.join(task_names())})")
+
+
+def _arms_of(model, where: str) -> list[str]:
+    """The arms a trajectory model drives (a GMR or joint-space key-point model: from its joint names)."""
+    kind = type(model).model_kind
+    if kind == "gmr":
+        names = list(model.dim_names_ or [])
+    elif kind == "keypoints" and model.space_ != "tip":
+        names = list(model.feature_names_ or [])
+    else:
+        arm = getattr(model, "arm_", None) if kind == "keypoints" else getattr(model, "arm", None)
+        return [str(arm)] if arm is not None else []
+    arms = sorted({str(n).split("/", 1)[0] for n in names if "/" in str(n)})
+    if len(arms) > 1:
+        raise LapsimError(f"{where}: one {kind} model spans arms {', '.join(arms)}; replay plays one model per "
+                          "instrument: learn the whole task in one file (lapsim learn DEMOS --method "
+                          f"{'gmr' if kind == 'gmr' else 'keypoints'} --out MODEL, without --arm) or one model "
+                          "per arm (--arm A)")
+    return arms
+
+
+def coverage_gaps(models: Iterable[Any], task) -> list[str]:
+    """What of ``task`` the models leave out: every arm of the task's robot for GMR and key points; every
+    (subtask, arm) for averaged motions. An empty list: they cover the whole task."""
+    from lapsim.sim.robots import ROBOT_ARMS
+
+    task_arms = list(ROBOT_ARMS.get(task.robot, ()))
+    subtasks = list(task.subtask_names)
+    arms_seen: set[str] = set()
+    pairs: set[tuple[str, int]] = set()
+    averaged = False
+    for item in models:
+        model, _, where = unwrap(item)
+        parts = [(p.model, f"{where}: part {i}") for i, p in enumerate(model.parts)] \
+            if type(model).model_kind == "task_model" else [(model, where)]
+        for m, w in parts:
+            arms = _arms_of(m, w)
+            arms_seen.update(arms)
+            if type(m).model_kind == "curve_average":
+                averaged = True
+                if m.subtask is not None:
+                    pairs.update((a, int(m.subtask)) for a in arms)
+    gaps = [f"arm {a}" for a in task_arms if a not in arms_seen]
+    if averaged:
+        for a in task_arms:
+            if a in arms_seen:
+                missing = [k for k in range(len(subtasks)) if (a, k) not in pairs]
+                if missing:
+                    gaps.append(f"subtask(s) {', '.join(f'{k} ({subtasks[k]})' for k in missing)} of arm {a}")
+    return gaps
+
+
+def check_covers_task(models: Iterable[Any], task) -> None:
+    """Refuse models that cover only part of ``task``, saying which arms and subtasks are missing."""
+    models = list(models)
+    gaps = coverage_gaps(models, task)
+    if gaps:
+        names = ", ".join(unwrap(m)[2] for m in models)
+        raise LapsimError(f"{names}: covers only part of task {task.name!r}; missing {'; '.join(gaps)}. Learn the "
+                          "whole task in one file (lapsim learn DEMOS --method M --out MODEL, without --arm and "
+                          "--subtask) or give a model for each missing part")

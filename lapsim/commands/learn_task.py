@@ -1,0 +1,99 @@
+"""The whole-task form of ``lapsim learn`` (the default of ``--method gmr``, ``keypoints`` and ``average``
+when neither ``--arm`` nor ``--subtask`` is given): every part of the task fitted with the per-arm /
+per-subtask fit of :mod:`lapsim.commands.learn` and written as one
+:class:`~lapsim.learn.task_model.TaskModel` file.
+
+- ``gmr``: one GMR per arm over the whole demonstrations (what ``--arm A`` fits, for every arm);
+- ``keypoints``: one key-point model per arm (``--arm A``, for every arm), with the set's mean jaw of that arm;
+- ``average``: one curve average per subtask and arm (``--arm A --subtask K``, for every pair), each with the
+  set's mean jaw of that arm over that subtask (the jaw :func:`lapsim.replay.builders.mean_jaw_profile`
+  gives a replay with ``--demos``), so the file replays without the set.
+
+The report holds the parts (arm, subtask and each part's own report). ``--trajectory-csv FILE.csv`` writes
+one CSV per part beside FILE: ``FILE_{arm}.csv`` (gmr, keypoints) or ``FILE_{arm}_subtask{k}.csv`` (average),
+each as the single model's CSV would be; the report's ``outputs.trajectory_csv`` lists them.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Callable
+
+
+__all__ = ["TASK_METHODS", "fit_task_model", "task_summary_lines", "part_csv_paths"]
+
+#: the methods whose default output is a whole-task bundle
+TASK_METHODS = ("gmr", "keypoints", "average")
+
+
+def _tag(arm: str, k: int | None) -> str:
+    return arm if k is None else f"{arm}_subtask{k}"
+
+
+def part_csv_paths(csv_path: Path, ds, method: str) -> list[Path]:
+    """The per-part CSV files of ``--trajectory-csv csv_path`` for a bundle (in the order of the parts)."""
+    suffix = csv_path.suffix or ".csv"
+    stem = csv_path.name[: -len(csv_path.suffix)] if csv_path.suffix else csv_path.name
+    return [csv_path.with_name(f"{stem}_{_tag(arm, k)}{suffix}") for arm, k in _parts(ds, method)]
+
+
+def _parts(ds, method: str) -> list[tuple[str, int | None]]:
+    if method == "average":
+        return [(arm, k) for k in range(len(ds.subtasks)) for arm in ds.arms]
+    return [(arm, None) for arm in ds.arms]
+
+
+def fit_task_model(ds, method: str, fit: Callable, **kw) -> tuple[Any, dict, list, dict]:
+    """Fit every part of the task with ``fit`` (the per-arm fit of ``lapsim learn``); returns (the
+    :class:`~lapsim.learn.task_model.TaskModel`, the report's fields, each part's CSV data in the order of
+    :func:`part_csv_paths`, the figures, named per part)."""
+    from lapsim.learn.task_model import TaskModel, TaskPart
+    from lapsim.replay.builders import mean_jaw_profile
+
+    timings = kw.pop("timings")
+    parts, reports, figs, csvs = [], [], {}, []
+    total_fit = 0.0
+    for arm, k in _parts(ds, method):
+        sub_timings: dict[str, float] = {}
+        model, extra, csv, part_figs = fit(ds, k, arm=arm, timings=sub_timings, **kw)
+        csvs.append(csv)
+        total_fit += sub_timings.get("fit", 0.0)
+        jaw = None
+        if method == "average":
+            jaw = mean_jaw_profile(ds, arm, k, int(model.length_))
+        elif method == "keypoints" and model.space_ == "tip":
+            jaw = mean_jaw_profile(ds, arm, None, int(len(model.generalized_time_)))
+        parts.append(TaskPart(model=model, arm=arm, subtask=k, jaw=jaw))
+        tag = _tag(arm, k)
+        for name, payload in part_figs.items():
+            stem, _, ext = name.rpartition(".")
+            figs[f"{stem}_{tag}.{ext}" if method != "gmr" else name] = payload
+        reports.append({"arm": arm, "subtask": None if k is None else {"index": k, "name": ds.subtasks[k]},
+                        "kind": type(model).model_kind, "jaw": jaw is not None, "report": extra,
+                        "timings_s": sub_timings})
+    timings["fit"] = total_fit
+    bundle = TaskModel(parts, task=ds.task, robot=ds.robot, rate=float(ds.rate), method=method, arms=list(ds.arms),
+                       subtasks=list(ds.subtasks))
+    extra = {"form": "task_model", "model_kind": TaskModel.model_kind, "arms": list(ds.arms),
+             "subtasks": list(ds.subtasks), "n_parts": len(parts), "parts": reports}
+    return bundle, extra, csvs, figs
+
+
+def task_summary_lines(rep: dict) -> list[str]:
+    """The printed lines of a bundle's report (after the first)."""
+    out = [f"  whole-task model: {rep['n_parts']} parts ({rep['method']}) covering arms {', '.join(rep['arms'])}"
+           + (f" and subtasks 0..{len(rep['subtasks']) - 1}" if rep["method"] == "average" else "")]
+    for p in rep["parts"]:
+        r = p["report"]
+        where = p["arm"] + ("" if p["subtask"] is None else f", subtask {p['subtask']['index']} "
+                                                              f"({p['subtask']['name']})")
+        if rep["method"] == "gmr":
+            rms = r["rms"]["per_instrument"][p["arm"]]
+            rot = "-" if rms["rotational_deg"] is None else f"{rms['rotational_deg']:.3f} deg"
+            lin = "-" if rms["translation_mm"] is None else f"{rms['translation_mm']:.3f} mm"
+            out.append(f"  {where}: K = {r['K']}, RMS (Eq. 14) rotational {rot}, translation {lin}")
+        elif rep["method"] == "keypoints":
+            out.append(f"  {where}: {r['n_states']} HMM states, cumulative RMSE {r['cumulative_rmse']['generalized']:.4g}")
+        else:
+            out.append(f"  {where}: average of {r['n_curves']} curves, {r['length']} samples")
+    return out
