@@ -62,6 +62,13 @@ COMMANDS: tuple[Command, ...] = (
             "averaged motions, recognizer theta). PATH is a demonstration set folder, a model file or a scene "
             "name. The file is checked with 'rerun rrd verify'.",
             add="add_review_arguments", run="run_review"),
+    Command("assess", "lapsim.commands.assess",
+            "score trainee runs against a reference set of expert runs",
+            "Objective skill assessment: standard metrics (time, path length, economy of motion, speed, "
+            "normalised jerk, idle time, clutch, bimanual dexterity, jaw, events) per run and per subtask, "
+            "the DTW distance to the reference runs and the Mahalanobis deviation from a GMR of them, each "
+            "standardised against the reference's leave-one-out spread, combined into one score (0 +- 1 for an "
+            "expert like the reference, higher is worse) and a grade. See docs/assessment.md."),
     Command("bench", "lapsim.commands.bench", "measure speed; prints a table and writes JSON",
             "Benchmarks. 'sim': steps/s and real-time factor of every scene, idle and with the instruments in "
             "contact with tissue or props, beside bare MuJoCo instruments. 'record': recording throughput per "
