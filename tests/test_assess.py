@@ -264,3 +264,13 @@ def test_the_da_vinci_clutch_is_counted():
     by_hand = sum(int(c[0]) + int(np.sum(c[1:] & ~c[:-1])) for c in clutch.T)
     assert by_hand > 0 and m["clutch_uses"] == by_hand
     assert math.isnan(m["jaw_openings"]) is False
+
+
+def test_what_an_import_filled_is_absent_not_zero(tissue):
+    d = tissue[0]
+    filled = [f"arms.{a}.{f}" for a in tissue.arms for f in ("jaw (zero)", "clutch (false)")]
+    imported = dataclasses.replace(d, meta={**d.meta, "import": {"filled": filled}})
+    m = run_metrics(imported, tissue.subtasks, tissue.arms, clutch=True)["run"]
+    assert math.isnan(m["jaw_openings"]) and math.isnan(m["clutch_uses"])
+    m = run_metrics(d, tissue.subtasks, tissue.arms, clutch=True)["run"]
+    assert m["clutch_uses"] == 0 and m["jaw_openings"] >= 1

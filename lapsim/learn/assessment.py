@@ -80,12 +80,19 @@ def _where(demo) -> str:
 
 
 # ----------------------------------------------------------------------------------------- the plain metrics
-def _has_jaw(demo, a: int) -> bool:
-    filled = demo.meta.get("import", {}).get("filled", []) if isinstance(demo.meta.get("import"), dict) else []
-    if "jaw" in (filled or []):
+def _filled(demo, arm: str, field: str) -> bool:
+    """Did the importer fill ``field`` of ``arm`` because the log lacks it (``meta.import.filled``)?"""
+    imp = demo.meta.get("import") if isinstance(demo.meta, dict) else None
+    filled = imp.get("filled", []) if isinstance(imp, dict) else []
+    return any(isinstance(f, str) and f.startswith(f"arms.{arm}.{field}") for f in (filled or []))
+
+
+def _has_jaw(demo, a: int, arm: str) -> bool:
+    """A jaw channel that is recorded (not filled by the importer) and not constant (a gripperless tool)."""
+    if _filled(demo, arm, "jaw"):
         return False
     jaw = np.asarray(demo.jaw)[:, a]
-    return float(np.ptp(jaw)) > 1e-9 if jaw.size else False
+    return bool(jaw.size) and float(np.ptp(jaw)) > 1e-9
 
 
 def _block(t, tips: list[np.ndarray], arms: Sequence[str]) -> dict[str, float]:
@@ -112,7 +119,8 @@ def run_metrics(demo, subtasks: Sequence[str], arms: Sequence[str], *, clutch: b
     """The standard metrics of one demonstration: ``{"run": {key: value}, "subtasks": {name: {key: value}}}``.
 
     Keys are ``family`` or ``family.arm``; NaN marks an absent value. ``clutch=False``: the clutch is not
-    recorded (``clutch_uses`` absent). Economy of motion of the run is the sum of the subtasks' path
+    recorded (``clutch_uses`` absent); it is also absent for a run whose importer filled every arm's clutch,
+    and a jaw that was filled or is constant counts no transitions (``jaw_*`` absent when no arm has one). Economy of motion of the run is the sum of the subtasks' path
     lengths over the sum of their straight-line distances (per tip).
     """
     t = np.asarray(demo.t, dtype=np.float64)
@@ -133,13 +141,14 @@ def run_metrics(demo, subtasks: Sequence[str], arms: Sequence[str], *, clutch: b
             chords[a] += float(np.linalg.norm(p[stop - 1] - p[s.start]))
     for a, arm in enumerate(arms):
         run[f"economy_of_motion.{arm}"] = paths[a] / chords[a] if chords[a] >= sm.MIN_CHORD else math.nan
-    run["clutch_uses"] = float(sum(sm.rising_edges(np.asarray(demo.clutch)[:, a]) for a in range(len(arms)))) \
-        if clutch else math.nan
+    with_clutch = [a for a, arm in enumerate(arms) if not _filled(demo, arm, "clutch")] if clutch else []
+    run["clutch_uses"] = float(sum(sm.rising_edges(np.asarray(demo.clutch)[:, a]) for a in with_clutch)) \
+        if with_clutch else math.nan
     if len(arms) >= 2:
         run["bimanual_dexterity"] = sm.speed_correlation(sm.tip_speed(t, tips[0]), sm.tip_speed(t, tips[1]))
     else:
         run["bimanual_dexterity"] = math.nan
-    jaws = [a for a in range(len(arms)) if _has_jaw(demo, a)]
+    jaws = [a for a, arm in enumerate(arms) if _has_jaw(demo, a, arm)]
     counts = [sm.jaw_transitions(np.asarray(demo.jaw)[:, a]) for a in jaws]
     run["jaw_openings"] = float(sum(c[0] for c in counts)) if jaws else math.nan
     run["jaw_closings"] = float(sum(c[1] for c in counts)) if jaws else math.nan
