@@ -229,7 +229,10 @@ class GMRModel(Estimator):
     K found by adaptive mean shift), ``pca`` (True/False), ``variance`` (PCA variance kept), ``bandwidth``
     (h0; None: plug-in rule), ``bandwidth_rule`` ("distance" | "marginal" | "pooled"), ``bandwidth_pairs`` (distance pairs for the
     "distance" rule; None: N, the samples of one aligned demonstration), ``standardize`` (divide every
-    dimension by its pooled standard deviation before DTW and PCA), ``dtw_window``, ``min_cluster`` (clusters
+    dimension by its pooled standard deviation before DTW and PCA), ``pca_scale`` (None: as ``standardize``;
+    "covariance": the PCA (and, with ``pca=False``, mean shift) on the covariance of the centred data in its own
+    units, as paper 000, while DTW keeps ``standardize``'s scaling; "standardized": on per-dimension standardized
+    data), ``dtw_window``, ``min_cluster`` (clusters
     with fewer points, as a fraction of all points, are dissolved into the nearest remaining one before EM),
     ``reg_covar`` (EM ridge, in latent units), ``ridge`` (relative ridge of the projected covariances),
     ``max_iter``/``tol`` (EM), ``em`` ("lapsim": our vectorised EM, the same algorithm as scikit-learn's,
@@ -254,7 +257,7 @@ class GMRModel(Estimator):
         "primitives": options(*_PRIMITIVES), "n_components": integer(1, none=True), "pca": boolean(),
         "variance": real(0.0, 1.0, lo_open=True), "bandwidth": real(0.0, lo_open=True, none=True),
         "bandwidth_rule": options("distance", "marginal", "pooled"), "bandwidth_pairs": integer(2, none=True),
-        "standardize": boolean(), "dtw_window": integer(1, none=True), "min_cluster": real(0.0, 1.0),
+        "standardize": boolean(), "pca_scale": options("covariance", "standardized", none=True), "dtw_window": integer(1, none=True), "min_cluster": real(0.0, 1.0),
         "reg_covar": real(0.0), "ridge": real(0.0), "max_iter": integer(1), "tol": real(0.0),
         "cov": options("total", "eq13"), "em": options("lapsim", "sklearn"), "missing": options("error", "drop"),
         "meanshift": mapping(none=True), "random_state": integer(0, none=True),
@@ -277,7 +280,8 @@ class GMRModel(Estimator):
                  bandwidth_pairs: int | None = None, standardize: bool = True, dtw_window: int | None = None, min_cluster: float = 0.005,
                  reg_covar: float = 1e-6, ridge: float = 1e-9, max_iter: int = 100, tol: float = 1e-3,
                  cov: str = "total", em: str = "lapsim", missing: str = "error", meanshift: dict | None = None, random_state: int = 0,
-                 projection: str = "eq9", select_k: str | None = None, k_max: int = 40):
+                 projection: str = "eq9", select_k: str | None = None, k_max: int = 40,
+                 pca_scale: str | None = None):
         self.primitives = primitives
         self.n_components = n_components
         self.pca = pca
@@ -300,6 +304,7 @@ class GMRModel(Estimator):
         self.projection = projection
         self.select_k = select_k
         self.k_max = k_max
+        self.pca_scale = pca_scale
 
     def _check_param_combination(self) -> None:
         if self.select_k is not None and self.n_components is not None:
@@ -369,10 +374,14 @@ class GMRModel(Estimator):
         Ts = aligned.reshape(M * N, D)
         tt = np.tile(t_ref, M)
 
-        # 2. PCA (on standardized signals)
+        # 2. PCA (on standardized signals, or with pca_scale="covariance" on the centred data in its units)
         t2 = _time.perf_counter()
         m = Ts.mean(axis=0)
-        Z = (Ts - m) / scale
+        if self.pca_scale is None:
+            pscale = scale
+        else:
+            pscale = np.where(constant, 1.0, sd) if self.pca_scale == "standardized" else np.ones(D)
+        Z = (Ts - m) / pscale
         if self.pca:
             from sklearn.decomposition import PCA
 
@@ -422,7 +431,7 @@ class GMRModel(Estimator):
         # 6. back to the original space (Eq. 9)
         t6 = _time.perf_counter()
         resp = gm.predict_proba(data)
-        W = scale[:, None] * A.T  # (D, d)
+        W = pscale[:, None] * A.T  # (D, d)
         d = A.shape[0]
         B = np.zeros((1 + D, 1 + d))
         B[0, 0] = 1.0

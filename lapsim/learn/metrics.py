@@ -23,7 +23,7 @@ from lapsim.learn.sequences import check_demonstrations
 
 __all__ = ["rms_error", "per_dimension_rms", "dimension_kinds", "rms_report", "align_to_model", "leave_one_out",
            "dtw_rmse", "mean_dtw_rmse", "linear_time_mean", "relative_score", "best_single_demo_score",
-           "generalization_scores"]
+           "generalization_scores", "eq14_rms", "align_to_reference", "paired_comparison"]
 
 _ROT_SUFFIX = ("pitch", "yaw", "roll", "handle", "jaw")
 _LIN_SUFFIX = ("insertion", "translation", "tip_x", "tip_y", "tip_z")
@@ -253,3 +253,81 @@ def generalization_scores(trajectory, demos, template=None, window: int | None =
         out["template_dtw_rmse"] = dtw_rmse(trajectory, template, window)
         out["naive_template_dtw_rmse"] = dtw_rmse(naive, template, window)
     return out
+
+
+# ------------------------------------------------------------------------------- Eq. 14 as written, reference
+# alignment, paired comparisons
+
+
+def eq14_rms(mean, aligned, dims: Sequence[int] | None = None) -> float:
+    """Eq. 14 as paper 000 writes it: sqrt( 1/(M N) sum_j sum_i ||X_hat_s,i - X_s,i||^2 ), the squared
+    Euclidean norm over the chosen dimensions summed, divided by M N only (``rms_error`` also divides by the
+    number of dimensions D: the two differ by a factor sqrt(D))."""
+    a = _aligned_array(aligned)
+    mu = np.asarray(mean, dtype=np.float64)
+    if mu.shape != a.shape[1:]:
+        raise LapsimError(f"RMS: generalized trajectory {mu.shape} does not match demonstrations {a.shape[1:]}")
+    err = a - mu[None]
+    if dims is not None:
+        err = err[:, :, list(dims)]
+    if err.size == 0:
+        raise LapsimError("RMS: no dimension selected")
+    return float(np.sqrt(np.sum(err**2) / (err.shape[0] * err.shape[1])))
+
+
+def align_to_reference(model, reference, reference_labels, reference_times, x, labels, times) -> np.ndarray:
+    """A held-out demonstration ``x`` (T, D) aligned as the training demonstrations were: per-subtask DTW onto
+    the model's reference demonstration (``reference`` (N, D), the training demonstration
+    ``model.reference_index_``), on the model's DTW scale (``model.scale_``) and window. Returns (N, D) on the
+    model's time base. Unlike :func:`align_to_model`, the alignment does not see the model's mean, so it cannot
+    lower the error it is scored with."""
+    from lapsim.learn.gmr import GMRModel, align_demonstrations
+
+    if not isinstance(model, GMRModel) or not hasattr(model, "priors_"):
+        raise LapsimError("align_to_reference: needs a fitted GMRModel")
+    ref = _series(reference, "align_to_reference reference")
+    a = _series(x, "align_to_reference demonstration")
+    if ref.shape != model.aligned_.shape[1:]:
+        raise LapsimError(f"align_to_reference: reference has shape {ref.shape}, the model's time base is "
+                          f"{model.aligned_.shape[1:]} (pass the training demonstration model.reference_index_)")
+    if a.shape[1] != ref.shape[1]:
+        raise LapsimError(f"align_to_reference: demonstration has {a.shape[1]} dimensions, the model {ref.shape[1]}")
+    L = [np.asarray(reference_labels).astype(np.int64), np.asarray(labels).astype(np.int64)]
+    if set(np.unique(L[1]).tolist()) != set(np.unique(L[0]).tolist()):
+        raise LapsimError("align_to_reference: the demonstration and the reference have different subtasks")
+    T = [np.asarray(reference_times, dtype=np.float64), np.asarray(times, dtype=np.float64)]
+    out, _, _, _ = align_demonstrations([ref, a], L, T, scale=model.scale_, window=model.dtw_window, reference=0)
+    return out[1]
+
+
+def paired_comparison(a, b, *, factor: float = 1.0) -> dict[str, Any]:
+    """Paired comparison of two methods' scores over the same folds or seeds (lower is better).
+
+    d_f = b_f - a_f for every fold f where both exist. The difference *exceeds its spread* when
+    |mean(d)| > ``factor`` * sd(d) (sample sd, ddof=1) with at least 2 pairs; otherwise it is *within
+    spread*. Also the sign count (folds where a < b) and the two-sided exact sign-test p-value (ties dropped).
+    Returns {"n", "mean_diff", "sd_diff", "a_better", "sign_p", "verdict"} with verdict "exceeds",
+    "within spread" or "n/a" (fewer than 2 pairs); "better" ("a" | "b" | None) when it exceeds."""
+    pairs = [(float(x), float(y)) for x, y in zip(a, b)
+             if x is not None and y is not None and np.isfinite(x) and np.isfinite(y)]
+    n = len(pairs)
+    if n == 0:
+        return {"n": 0, "mean_diff": None, "sd_diff": None, "a_better": 0, "sign_p": None, "verdict": "n/a",
+                "better": None}
+    d = np.array([y - x for x, y in pairs])
+    mean = float(d.mean())
+    sd = float(d.std(ddof=1)) if n > 1 else None
+    pos, neg = int(np.sum(d > 0)), int(np.sum(d < 0))
+    m = pos + neg
+    if m:
+        k = min(pos, neg)
+        p = min(1.0, 2.0 * sum(math.comb(m, i) for i in range(k + 1)) / 2.0**m)
+    else:
+        p = 1.0
+    if n < 2:
+        verdict = "n/a"
+    else:
+        verdict = "exceeds" if abs(mean) > float(factor) * sd and mean != 0.0 else "within spread"
+    better = None if verdict != "exceeds" else ("a" if mean > 0 else "b")
+    return {"n": n, "mean_diff": mean, "sd_diff": sd, "a_better": pos, "sign_p": float(p), "verdict": verdict,
+            "better": better}
