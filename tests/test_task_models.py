@@ -244,3 +244,11 @@ def test_bundle_csv_is_one_file_per_part(td_dir, tmp_path):
     with pytest.raises(LapsimError, match="--arm all applies to --method gmr or recognizer"):
         learn(td_dir, "average", tmp_path / "x.npz", arm="all")
     assert not (tmp_path / "x.npz").exists()
+
+
+def test_a_bundle_of_another_task_is_refused_naming_both(learned, capsys):
+    path, _, _ = learned["gmr"]
+    capsys.readouterr()
+    assert main(["replay", str(path), "--scene", "laptrainer_clip_deployment", "--n", "0", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "a whole-task model of task 'tissue_division'" in err and "task 'clip_deployment'" in err

@@ -115,6 +115,10 @@ def coverage_gaps(models: Iterable[Any], task) -> list[str]:
     averaged = False
     for item in models:
         model, _, where = unwrap(item)
+        learned_for = getattr(model, "task", None) if type(model).model_kind == "task_model" else None
+        if learned_for and learned_for != task.name:
+            raise LapsimError(f"{where}: a whole-task model of task {learned_for!r}; scene {task.scene_name!r} is "
+                              f"task {task.name!r}")
         parts = [(p.model, f"{where}: part {i}") for i, p in enumerate(model.parts)] \
             if type(model).model_kind == "task_model" else [(model, where)]
         for m, w in parts:
@@ -124,6 +128,8 @@ def coverage_gaps(models: Iterable[Any], task) -> list[str]:
                 averaged = True
                 if m.subtask is not None:
                     pairs.update((a, int(m.subtask)) for a in arms)
+    if arms_seen - set(task_arms):  # another robot's model: the replay's own check names the arms it lacks
+        return []
     gaps = [f"arm {a}" for a in task_arms if a not in arms_seen]
     if averaged:
         for a in task_arms:
