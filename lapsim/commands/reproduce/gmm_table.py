@@ -372,6 +372,9 @@ def format_gmm_table(result: dict) -> str:
         lines.append("h0 (plug-in, latent units): " + ", ".join(f"{a} {_fmt(ad[a]['h0'], 3)}" for a in s["arms"])
                      + (f"   paper: left {PAPER_GMM['h0'][0]}, right {PAPER_GMM['h0'][1]}; K left 8, right 13, "
                         "fixed bandwidth 6 / 14" if main else ""))
+        lines.append("in-sample per joint (Eq. 14 also divided by the number of rotational joints, as rms_error): "
+                     + "; ".join(f"{GMM_LABELS[m]} " + ", ".join(f"{a} {_fmt(s['summary'][m][a]['per_joint_deg'])}"
+                                                                  for a in s["arms"]) for m in GMM_METHODS))
         lines.append("adaptive, held-out aligned to the model's own mean instead (biased low, not used above): "
                      + ", ".join(f"{a} {_fmt(ad[a]['held_eq14_deg_model_aligned'])}" for a in s["arms"])
                      + "; pooled over every held-out demonstration: "
