@@ -172,3 +172,82 @@ def test_nan_and_zero_quaternion_raise():
     b[3, 3:] = 0.0
     with pytest.raises(LapsimError, match="zero quaternion"):
         CurveAverager().fit([a, b])
+
+
+# ------------------------------------------------------------------ stopping rule, speed, quality (issue 11)
+def _generated(seed, m, n, spread=0.5):
+    from lapsim.learn.synthetic import make_demonstrations
+
+    return make_demonstrations(n_demos=m, n_dims=3, n_samples=n, length_spread=spread, seed=seed, rate=30.0)
+
+
+def test_warping_function_keeps_the_ends_of_the_curve():
+    from lapsim.learn.averaging import warping_function
+
+    ref = np.array([[0.0, 0, 0], [1, 0, 0], [2, 0, 0]])
+    c = np.array([[0.0, 0, 0], [1, 0, 0], [2, 0, 0], [2, 0, 0], [2, 0, 0]])
+    # the last reference sample matches samples 2, 3, 4: their mean (3) would shorten the average
+    h = warping_function(ref, c)
+    assert np.allclose(h, [0.0, 1.0, 4.0])
+    back = warping_function(c, ref)
+    assert np.allclose(back, [0.0, 1.0, 2.0, 2.0, 2.0])
+
+
+@pytest.mark.parametrize("seed, m, n", [(0, 12, 600), (1, 8, 1500), (2, 20, 300)])
+def test_generated_sets_stop_by_the_rule_and_beat_the_naive_mean(seed, m, n):
+    from lapsim.learn.metrics import dtw_rmse, linear_time_mean, relative_score
+
+    s = _generated(seed, m, n)
+    model = CurveAverager().fit(s.demos)
+    assert model.converged_ and model.n_iter_ < model.max_iter
+    h = model.history_
+    # the documented rule: every step before the last lowered the lowest cost by more than tol, the last did not
+    assert h[-1] >= (1 - model.tol) * min(h[:-1])
+    assert all(h[j] < (1 - model.tol) * min(h[:j]) for j in range(1, len(h) - 1))
+    assert model.best_iter_ == 1 + int(np.argmin(h[1:]))
+    assert relative_score(model.average_, s.demos) <= 0.95
+    naive = linear_time_mean(s.demos)
+    assert dtw_rmse(model.average_, s.template) < 0.5 * dtw_rmse(naive, s.template)
+
+
+def test_band_and_coarse_alignment_keep_the_full_resolution_result():
+    from lapsim.learn.metrics import mean_dtw_rmse
+
+    s = _generated(3, 6, 1200, spread=0.3)
+    fast = CurveAverager().fit(s.demos)
+    full = CurveAverager(band=None, align_samples=None, max_iter=3).fit(s.demos)
+    assert fast.length_ == full.length_
+    a, b = mean_dtw_rmse(fast.average_, s.demos), mean_dtw_rmse(full.average_, s.demos)
+    assert abs(a - b) <= 0.01 * b
+
+
+def test_25_curves_of_2000_to_6000_samples_well_under_20_s():
+    import time
+
+    s = _generated(4, 25, 4000)
+    lengths = [len(d) for d in s.demos]
+    assert min(lengths) >= 2000 and max(lengths) <= 6000
+    t0 = time.process_time()
+    model = CurveAverager().fit(s.demos)
+    assert time.process_time() - t0 < 20.0
+    assert model.converged_ and model.length_ == round(np.mean(lengths))
+
+
+def test_limit_cycle_is_detected_and_the_best_iterate_returned(monkeypatch):
+    import lapsim.learn.averaging as averaging
+
+    a = np.zeros((4, 3))
+    b = np.ones((4, 3))
+    seq = iter([(a, 1.0), (b, 0.5), (a, 0.25), (b, 0.5)])  # averages A, B, A, B; the cost of each step's reference
+
+    def fake(reference, curves, weights, *opts):
+        if weights is not None:  # the pairwise merge
+            return np.full((4, 3), 5.0), [np.zeros(4)] * len(curves), np.zeros(len(curves))
+        avg, cost = next(seq)
+        return avg.copy(), [np.full(4, cost)] * len(curves), np.full(len(curves), cost)
+
+    monkeypatch.setattr(averaging, "_step", fake)
+    model = CurveAverager(tol=0.1).fit([np.zeros((4, 3)), np.zeros((5, 3))])
+    # costs: merge 1.0, A 0.5, B 0.25; the third step gives A again: a cycle, and B (lowest cost) is returned
+    assert model.limit_cycle_ and model.converged_ and model.n_iter_ == 3
+    assert model.best_iter_ == 2 and np.array_equal(model.average_, b)

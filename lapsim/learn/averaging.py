@@ -77,36 +77,70 @@ def _sample_positions(p: np.ndarray, u: np.ndarray) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------------------------- the step
-def _rms_change(a: np.ndarray, b: np.ndarray) -> float:
-    """RMS distance between the positions of two curves of equal length (inf when lengths differ)."""
-    if a.shape[0] != b.shape[0]:
-        return float("inf")
-    return float(np.sqrt(np.mean(np.sum((a[:, :3] - b[:, :3]) ** 2, axis=1))))
+def _same(a: np.ndarray, b: np.ndarray) -> bool:
+    """The same average (a repeated alignment gives the same curve up to rounding)."""
+    if a.shape != b.shape:
+        return False
+    scale = 1.0 + float(np.max(np.abs(a)))
+    return bool(np.max(np.abs(a - b)) <= 1e-12 * scale)
 
 
-def warping_function(ref_pos: np.ndarray, pos: np.ndarray, window: int | None = None) -> np.ndarray:
-    """``h(i)``, ``i = 0..N-1``: the mean index of ``pos`` matched by DTW to reference sample ``i``."""
-    path = warping_path(ref_pos, pos, window=window)
-    n = ref_pos.shape[0]
-    counts = np.bincount(path[:, 0], minlength=n)
-    return np.bincount(path[:, 0], weights=path[:, 1].astype(np.float64), minlength=n) / counts
+def _resampled(p: np.ndarray, n: int) -> np.ndarray:
+    """``p`` (T, d) linearly resampled to ``n`` samples over the same span."""
+    if p.shape[0] == n:
+        return p
+    return _sample_positions(p, np.linspace(0.0, p.shape[0] - 1.0, n))
 
 
-def average_step(
-    reference: np.ndarray,
-    curves: Sequence[np.ndarray],
-    weights: np.ndarray | None = None,
-    window: int | None = None,
-) -> tuple[np.ndarray, list[np.ndarray]]:
-    """One Wang-Gasser step: ``(average (tau, d), shift functions u^k (tau,) each)`` (Eq. 5-6).
+def _align(ref_pos: np.ndarray, pos: np.ndarray, window: int | None, band: float | None,
+           align_samples: int | None) -> tuple[np.ndarray, float]:
+    """``(h (N,), cost)``: the warping function of ``pos`` onto ``ref_pos`` and the mean squared distance
+    matched by the DTW path (on the grid the DTW saw).
 
-    ``reference`` and ``curves`` share the layout (T, 3) or (T, 7); DTW uses the first 3 columns.
+    With ``align_samples`` (and a reference longer than that) both curves are resampled to ``align_samples``
+    samples for the DTW and ``h`` is interpolated back; with ``band`` the curve is resampled to the
+    reference's (alignment) length, so that the Sakoe-Chiba band ``|j - i| < band * n`` is a band about the
+    linear time normalisation; ``window`` (samples) replaces the band. Neither: DTW of the raw curves.
     """
+    N, T = ref_pos.shape[0], pos.shape[0]
+    n = N if not align_samples or N <= align_samples else int(align_samples)
+    if band is None and n == N:
+        r, c = ref_pos, pos
+    else:
+        r, c = _resampled(ref_pos, n), _resampled(pos, n)
+    if window is None and band is not None:
+        window = max(2, int(np.ceil(band * n)))
+    path = warping_path(r, c, window=window)
+    d = r[path[:, 0]] - c[path[:, 1]]
+    cost = float(np.sum(d * d)) / path.shape[0]
+    counts = np.bincount(path[:, 0], minlength=r.shape[0])
+    h = np.bincount(path[:, 0], weights=path[:, 1].astype(np.float64), minlength=r.shape[0]) / counts
+    # the path starts at (0, 0) and ends at (n-1, m-1); the mean index there would pull the ends inwards
+    # when an end sample is matched several times (the average would then lose length from one iteration
+    # to the next)
+    h[0], h[-1] = 0.0, c.shape[0] - 1.0
+    if c.shape[0] != T:
+        h *= (T - 1.0) / (c.shape[0] - 1.0)
+    if r.shape[0] != N:
+        h = np.interp(np.linspace(0.0, r.shape[0] - 1.0, N), np.arange(r.shape[0], dtype=np.float64), h)
+    return h, cost
+
+
+def warping_function(ref_pos: np.ndarray, pos: np.ndarray, window: int | None = None, *, band: float | None = None,
+                     align_samples: int | None = None) -> np.ndarray:
+    """``h(i)``, ``i = 0..N-1``: the mean index of ``pos`` matched by DTW to reference sample ``i``
+    (``h(0) = 0``, ``h(N-1) = T-1``; fractional with ``band`` or ``align_samples``, see ``docs/learn/averaging.md``)."""
+    return _align(ref_pos, pos, window, band, align_samples)[0]
+
+
+def _step(reference, curves, weights, window, band, align_samples):
     m = len(curves)
     w = np.ones(m) if weights is None else np.asarray(weights, dtype=np.float64)
     w = w / w.sum()
     n_ref = reference.shape[0]
-    hk = np.stack([warping_function(reference[:, :3], c[:, :3], window) for c in curves])  # (M, N)
+    aligned = [_align(reference[:, :3], c[:, :3], window, band, align_samples) for c in curves]
+    hk = np.stack([a[0] for a in aligned])  # (M, N)
+    costs = np.array([a[1] for a in aligned])
     h = w @ hk  # Eq. 5
     tau = max(2, int(round(h[-1] + 1.0)))
     t = np.linspace(0.0, h[-1], tau)
@@ -115,9 +149,27 @@ def average_step(
     grid = np.arange(n_ref, dtype=np.float64)
     shifts = [np.interp(h_inv, grid, hk[k]) for k in range(m)]
     pos = sum(w[k] * _sample_positions(curves[k][:, :3], shifts[k]) for k in range(m))  # Eq. 6
+    return pos, shifts, costs
+
+
+def average_step(
+    reference: np.ndarray,
+    curves: Sequence[np.ndarray],
+    weights: np.ndarray | None = None,
+    window: int | None = None,
+    *,
+    band: float | None = None,
+    align_samples: int | None = None,
+) -> tuple[np.ndarray, list[np.ndarray]]:
+    """One Wang-Gasser step: ``(average (tau, d), shift functions u^k (tau,) each)`` (Eq. 5-6).
+
+    ``reference`` and ``curves`` share the layout (T, 3) or (T, 7); DTW uses the first 3 columns.
+    """
+    pos, shifts, _ = _step(reference, curves, weights, window, band, align_samples)
     if reference.shape[1] == 3:
         return pos, shifts
-    return np.concatenate([pos, carry_orientations(curves, shifts, w)], axis=1), shifts
+    w = np.ones(len(curves)) if weights is None else np.asarray(weights, dtype=np.float64)
+    return np.concatenate([pos, carry_orientations(curves, shifts, w / w.sum())], axis=1), shifts
 
 
 def carry_orientations(curves: Sequence[np.ndarray], shifts: Sequence[np.ndarray], weights=None) -> np.ndarray:
@@ -190,8 +242,15 @@ class CurveAverager(Estimator):
     Parameters
     ----------
     max_iter : most averaging iterations after the initial pairwise-merge reference.
-    tol : convergence when the RMS change of the average positions between iterations is <= tol (m).
-    window : optional DTW band (samples), see :func:`lapsim.learn.dtw.warping_path`.
+    tol : the stopping rule: stop when an iterate lowers the lowest alignment cost so far by less than the
+        fraction ``tol`` (the cost: the mean over the curves of the mean squared distance matched by DTW to the
+        iterate), and return the iterate of lowest cost; ``docs/learn/averaging.md``.
+    band : Sakoe-Chiba band of the DTW as a fraction of the alignment length, about the linear time
+        normalisation (each curve is resampled to the reference's length for the alignment); None: no band.
+    align_samples : the DTW aligns curves resampled to at most this many samples, the warping functions are
+        interpolated back to the full length (the average is always taken from the full curves); None: the
+        full length.
+    window : a DTW band in samples (see :func:`lapsim.learn.dtw.warping_path`); replaces ``band`` when set.
     rate : sampling rate (Hz) of the curves; only used for the time column ``t_`` (``fit_demoset``: the set's
         rate when None).
     subtask, arm : which subtask and arm (name, index, or None: the only arm) ``fit_demoset`` averages.
@@ -199,26 +258,32 @@ class CurveAverager(Estimator):
     Fitted attributes
     -----------------
     average_ (tau, 7 or 3), normalized_ (same, ``T_1 = 0, R_1 = Id``), reference_init_ (the positions
-    (tau_0, 3) of the two-by-two merge), shift_functions_ (list of (tau,) fractional indices ``u^k`` into each curve for the final
-    average), n_iter_, converged_, limit_cycle_ (True when the iteration stopped on a 2-cycle: discrete DTW
-    can alternate between two alignments of equal cost; the last average is kept), history_ (RMS change per
-    iteration), length_ (= tau), t_ (tau,) seconds
-    (``None`` without a rate), n_curves_, lengths_, n_features_in_ (7 or 3).
+    (tau_0, 3) of the two-by-two merge), shift_functions_ (list of (tau,) fractional indices ``u^k`` into each
+    curve for the returned average), n_iter_ (averaging steps run), best_iter_ (the step whose average is
+    returned), converged_ (True when the stopping rule stopped the iteration, False at ``max_iter``),
+    limit_cycle_ (True when an average repeated an earlier one: the alignments cycle), history_ (the
+    alignment cost of the reference of every step: the pairwise merge, then the averages of steps 1, 2, ...),
+    length_ (= tau), t_ (tau,) seconds (``None`` without a rate), n_curves_, lengths_, n_features_in_ (7 or 3).
     """
 
     model_kind = MODEL_KIND
     _parameters = {
-        "max_iter": integer(1), "tol": real(0.0), "window": integer(1, none=True),
+        "max_iter": integer(1), "tol": real(0.0), "band": real(0.0, 1.0, lo_open=True, none=True),
+        "align_samples": integer(10, none=True), "window": integer(1, none=True),
         "rate": real(0.0, lo_open=True, none=True), "subtask": integer(0, none=True), "arm": arm(none=True),
     }
     _fitted_arrays = {"average": "average_", "normalized": "normalized_", "reference_init": "reference_init_"}
-    _fitted_meta = {"n_iter": "n_iter_", "converged": "converged_", "limit_cycle": "limit_cycle_",
-                    "history": "history_", "n_curves": "n_curves_", "lengths": "lengths_", "rate": "rate_"}
+    _fitted_meta = {"n_iter": "n_iter_", "best_iter": "best_iter_", "converged": "converged_",
+                    "limit_cycle": "limit_cycle_", "history": "history_", "n_curves": "n_curves_",
+                    "lengths": "lengths_", "rate": "rate_"}
 
-    def __init__(self, max_iter: int = 30, tol: float = 1e-6, window: int | None = None, rate: float | None = None,
+    def __init__(self, max_iter: int = 30, tol: float = 1e-3, band: float | None = 0.25,
+                 align_samples: int | None = 1000, window: int | None = None, rate: float | None = None,
                  subtask: int | None = None, arm: int | str | None = None):
         self.max_iter = max_iter
         self.tol = tol
+        self.band = band
+        self.align_samples = align_samples
         self.window = window
         self.rate = rate
         self.subtask = subtask
@@ -241,6 +306,7 @@ class CurveAverager(Estimator):
     def _fit(self, curves, rate) -> "CurveAverager":
         data = _check_curves(curves)
         m = len(data)
+        opts = (self.window, self.band, self.align_samples)
         # initial reference: merge two by two, weights = number of curves represented
         # DTW sees the positions only, so the orientations never influence the alignment: iterate on the
         # positions and carry the orientations once, with the final shift functions (the same result as
@@ -251,42 +317,46 @@ class CurveAverager(Estimator):
             merged = []
             for a in range(0, len(items) - 1, 2):
                 (ca, wa), (cb, wb) = items[a], items[a + 1]
-                avg, _ = average_step(ca, [ca, cb], np.array([wa, wb]), self.window)
+                avg, _, _ = _step(ca, [ca, cb], np.array([wa, wb]), *opts)
                 merged.append((avg, wa + wb))
             if len(items) % 2:
                 merged.append(items[-1])
             items = merged
         reference = items[0][0]
         self.reference_init_ = reference
-        history = []
-        converged = False
-        cycle = False
-        shifts: list[np.ndarray] = []
+        # iterates[j] = (average of step j, its shift functions); costs[j] = alignment cost of iterate j (known
+        # one step later, when the curves are aligned to it); iterate 0 is the pairwise merge
+        iterates: list[tuple[np.ndarray, list[np.ndarray]]] = [(reference, [])]
+        costs: list[float] = []
+        converged = cycle = False
         n_iter = 0
-        previous = None
         for n_iter in range(1, int(self.max_iter) + 1):
-            avg, shifts = average_step(reference, positions, None, self.window)
-            change = _rms_change(avg, reference)
-            history.append(change)
-            if change <= self.tol:
-                reference = avg
-                converged = True
+            avg, shifts, c = _step(reference, positions, None, *opts)
+            costs.append(float(np.mean(c)))
+            iterates.append((avg, shifts))
+            if n_iter >= 2 and costs[-1] >= (1.0 - self.tol) * min(costs[:-1]):
+                converged = True  # iterate n-1 did not lower the lowest cost so far by the fraction tol
                 break
-            if previous is not None and _rms_change(avg, previous) <= self.tol:
-                # discrete DTW paths can alternate between two equally good alignments: a 2-cycle is a
-                # fixed point of the two-step map; stop there rather than spin to max_iter
-                reference = avg
-                converged = cycle = True
+            if _same(avg, reference):
+                converged = True  # a fixed point
                 break
-            previous, reference = reference, avg
+            if any(_same(avg, it[0]) for it in iterates[:-2]):
+                converged = cycle = True  # the alignments repeat: the iteration is in a limit cycle
+                break
+            reference = avg
+        # costs[j] is the cost of iterate j (iterate 0: the pairwise merge, never returned: it has no shift
+        # functions); return the evaluated average of lowest cost, or the only average there is
+        best = 1 + int(np.argmin(costs[1:])) if len(costs) >= 2 else 1
+        reference, shifts = iterates[best]
         if data[0].shape[1] == 7:
             reference = np.concatenate([reference, carry_orientations(data, shifts)], axis=1)
         self.average_ = reference
         self.shift_functions_ = shifts
         self.n_iter_ = n_iter
+        self.best_iter_ = best
         self.converged_ = converged
         self.limit_cycle_ = cycle
-        self.history_ = history
+        self.history_ = costs
         self.length_ = int(reference.shape[0])
         self.n_curves_ = m
         self.lengths_ = [int(c.shape[0]) for c in data]
