@@ -121,9 +121,22 @@ def test_mahalanobis_of_samples_from_the_gaussians_is_chi_square():
     # the model path: the GMR mean itself, slowed down, is at distance ~0 after DTW
     ref = load_set(shipped_sets_dir() / "clip_deployment_s2")
     mm = ModelMetrics(_subset(ref, range(8)), n_components=6, folds=2)
-    mu, prec = mm.full
+    mu, prec, _ = mm.full
     slowed = np.repeat(mu, 2, axis=0)
     assert np.mean(mm.mahalanobis(slowed, mu, prec)) == pytest.approx(0.0, abs=1e-9)
+
+
+def test_gmm_log_density_equals_scipy_mixture():
+    from scipy.stats import multivariate_normal
+    from lapsim.learn.assessment import gmm_log_density
+    rng = np.random.default_rng(3)
+    priors = np.array([0.3, 0.7])
+    means = rng.normal(0, 1, (2, 3))
+    A = rng.normal(0, 1, (2, 3, 3))
+    covs = A @ np.transpose(A, (0, 2, 1)) + 0.1 * np.eye(3)
+    X = rng.normal(0, 2, (50, 3))
+    expected = np.log(sum(p * multivariate_normal(m, c).pdf(X) for p, m, c in zip(priors, means, covs)))
+    assert gmm_log_density(X, priors, means, covs) == pytest.approx(expected, rel=1e-10)
 
 
 @pytest.fixture(scope="module")

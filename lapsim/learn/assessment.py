@@ -37,7 +37,7 @@ from lapsim.errors import LapsimError
 from lapsim.learn import skill_metrics as sm
 
 __all__ = ["RUN_METRICS", "SUBTASK_METRICS", "ABS_FLOOR", "GRADES", "run_metrics", "check_compatible",
-           "ModelMetrics", "assess", "grade", "format_table"]
+           "ModelMetrics", "gmm_log_density", "assess", "grade", "format_table"]
 
 # metric family -> (weight in the score, sign: +1 more is worse, -1 more is better, unit)
 RUN_METRICS: dict[str, tuple[float, int, str]] = {
@@ -57,6 +57,7 @@ RUN_METRICS: dict[str, tuple[float, int, str]] = {
     "events": (0.5, +1, ""),
     "dtw_distance": (2.0, +1, "m"),
     "gmr_mahalanobis": (2.0, +1, ""),
+    "gmm_loglik": (1.0, -1, ""),
 }
 SUBTASK_METRICS = ("completion_time", "path_length", "economy_of_motion", "mean_speed", "peak_speed",
                    "log_jerk", "idle_time", "idle_ratio")
@@ -65,7 +66,7 @@ ABS_FLOOR: dict[str, float] = {
     "completion_time": 0.5, "path_length": 0.005, "economy_of_motion": 0.05, "mean_speed": 0.001,
     "peak_speed": 0.002, "log_jerk": 0.1, "idle_time": 0.5, "idle_ratio": 0.02, "clutch_uses": 0.5,
     "bimanual_dexterity": 0.05, "jaw_openings": 0.5, "jaw_closings": 0.5, "error_events": 0.5, "events": 0.5,
-    "dtw_distance": 0.001, "gmr_mahalanobis": 0.5,
+    "dtw_distance": 0.001, "gmr_mahalanobis": 0.5, "gmm_loglik": 0.5,
 }
 REL_FLOOR = 0.05
 GRADES = (("expert", 2.0), ("intermediate", 5.0), ("novice", math.inf))
@@ -225,7 +226,7 @@ class ModelMetrics:
         mean, cov = m.predict()
         D = mean.shape[1]
         prec = np.linalg.inv(cov + 1e-9 * np.eye(D)[None])
-        return mean, prec
+        return mean, prec, (m.t_.copy(), m.priors_.copy(), m.means_.copy(), m.covariances_.copy())
 
     @staticmethod
     def _dtw_rms(x, y) -> float:
@@ -248,15 +249,46 @@ class ModelMetrics:
         d = w - mean
         return np.einsum("ti,tij,tj->t", d, prec, d)
 
+    def _model(self, exclude: int | None):
+        """(GMR mean, its precisions, the GMM) fitted on all reference runs, or without ``exclude``'s fold."""
+        return self.full if exclude is None else self.fold_models[int(self.fold_of[exclude])]
+
     def gmr_mahalanobis(self, x, exclude: int | None = None) -> float:
         if not self.gmr:
             return math.nan
-        mean, prec = self.full if exclude is None else self.fold_models[int(self.fold_of[exclude])]
+        mean, prec, _ = self._model(exclude)
         return float(np.mean(self.mahalanobis(x, mean, prec)))
+
+    def gmm_loglik(self, x, exclude: int | None = None) -> float:
+        """Mean log-density of the run's samples, DTW-warped onto the reference time base, as points
+        ``[t, x]`` under the GMM the GMR conditions (log of 1/(s m^D))."""
+        if not self.gmr:
+            return math.nan
+        from lapsim.learn.dtw import warp_onto, warping_path
+        mean, _, (t, priors, means, covs) = self._model(exclude)
+        x = np.asarray(x, dtype=np.float64)
+        w = warp_onto(warping_path(mean, x), x, mean.shape[0])
+        return float(np.mean(gmm_log_density(np.column_stack([t, w]), priors, means, covs)))
 
     def of(self, demo, exclude: int | None = None) -> dict[str, float]:
         x = _stack(demo)
-        return {"dtw_distance": self.dtw_distance(x, exclude), "gmr_mahalanobis": self.gmr_mahalanobis(x, exclude)}
+        return {"dtw_distance": self.dtw_distance(x, exclude), "gmr_mahalanobis": self.gmr_mahalanobis(x, exclude),
+                "gmm_loglik": self.gmm_loglik(x, exclude)}
+
+
+def gmm_log_density(X, priors, means, covariances) -> np.ndarray:
+    """``log sum_k pi_k N(x; mu_k, Sigma_k)`` for every row of X (N, d) under a full-covariance mixture."""
+    X = np.asarray(X, dtype=np.float64)
+    logs = []
+    for pi, mu, S in zip(priors, means, covariances):
+        L = np.linalg.cholesky(S)
+        y = np.linalg.solve(L, (X - mu).T)
+        logdet = 2.0 * float(np.sum(np.log(np.diag(L))))
+        logs.append(math.log(max(float(pi), 1e-300)) - 0.5 * (X.shape[1] * math.log(2 * math.pi) + logdet
+                                                             + np.sum(y * y, axis=0)))
+    a = np.stack(logs, axis=0)
+    top = a.max(axis=0)
+    return top + np.log(np.sum(np.exp(a - top), axis=0))
 
 
 # ----------------------------------------------------------------------------------------- standardisation
@@ -403,7 +435,7 @@ def format_table(report: dict[str, Any], keys: Sequence[str] | None = None) -> s
     short = {"completion_time": "time", "path_length": "path", "economy_of_motion": "econ", "mean_speed": "vmean",
              "log_jerk": "jerk", "idle_time": "idle", "idle_ratio": "idle%", "clutch_uses": "clutch",
              "bimanual_dexterity": "bimanual", "jaw_openings": "jaw", "error_events": "errors",
-             "dtw_distance": "dtw", "gmr_mahalanobis": "mahal"}
+             "dtw_distance": "dtw", "gmr_mahalanobis": "mahal", "gmm_loglik": "loglik"}
     heads = [short.get(_family(k), _family(k)) + ("." + k.split(".", 1)[1] if "." in k else "") for k in keys]
     lines = [f"assessment of {report['trainee']['n_runs']} run(s) against {report['reference']['n_runs']} "
              f"reference run(s) of {report['task']} ({report['robot']}); z per metric, score: higher is worse",
