@@ -160,6 +160,7 @@ def held_out(tissue):
             u = np.linspace(0, 1, s.stop - s.start)
             p[s, 0, 2] += a * np.sin(np.pi * u) ** 2
             runs.append(dataclasses.replace(d, tip_pos=p, name=f"{d.name}:detour{a}"))
+    runs += [dataclasses.replace(tissue[i], name=f"{tissue[i].name}:copy") for i in (0, 5, 10)]
     report = assess(reference, _subset(tissue, (), demos=runs), **FAST)
     return report, runs
 
@@ -177,6 +178,15 @@ def test_held_out_expert_runs_score_near_zero(held_out):
     assert all(grade(s) == "expert" for s in clean)
     loo = [s for s in report["reference"]["loo_scores"]]
     assert np.mean(loo) == pytest.approx(0.0, abs=1e-9) and np.std(loo, ddof=1) == pytest.approx(1.0)
+
+
+def test_a_run_copied_from_the_reference_scores_inside_its_range(held_out):
+    report, _ = held_out
+    loo = report["reference"]["loo_scores"]
+    copies = _scores(report, ":copy")
+    assert len(copies) == 3
+    # in-sample (the model has seen it), so at most as far out as the reference's own leave-one-out scores
+    assert all(min(loo) - 1.0 <= s <= max(loo) for s in copies), (copies, min(loo), max(loo))
 
 
 @pytest.mark.parametrize("kind,levels", [("tremor", (0.0005, 0.001, 0.002)), ("slow", (1.25, 1.5, 2.0)),
