@@ -247,7 +247,8 @@ def test_bad_input_is_one_message(tissue):
     d = tissue[5]
     label = np.asarray(d.label).copy()
     label[label == 3] = 4  # subtask 3 has no sample
-    with pytest.raises(LapsimError, match=r"tissue_division_0005: field 'label' has no sample of subtask 3"):
+    where = r"tissue_division/tissue_division_0005\.npz: field 'label' has no sample of subtask 3"
+    with pytest.raises(LapsimError, match=where):
         assess(_subset(tissue, range(5)), _subset(tissue, (), demos=[dataclasses.replace(d, label=label)]))
 
 

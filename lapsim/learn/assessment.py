@@ -80,6 +80,11 @@ def _where(demo) -> str:
     return demo.name or "run"
 
 
+def _file(ds, demo) -> str:
+    """The demonstration's file in its set (the loader names each file after its stem)."""
+    return f"{ds.path}/{demo.name}.npz" if ds.path is not None and demo.name else _where(demo)
+
+
 # ----------------------------------------------------------------------------------------- the plain metrics
 def _filled(demo, arm: str, field: str) -> bool:
     """Did the importer fill ``field`` of ``arm`` because the log lacks it (``meta.import.filled``)?"""
@@ -116,14 +121,17 @@ def _block(t, tips: list[np.ndarray], arms: Sequence[str]) -> dict[str, float]:
     return out
 
 
-def run_metrics(demo, subtasks: Sequence[str], arms: Sequence[str], *, clutch: bool = True) -> dict[str, Any]:
+def run_metrics(demo, subtasks: Sequence[str], arms: Sequence[str], *, clutch: bool = True,
+                where: str | None = None) -> dict[str, Any]:
     """The standard metrics of one demonstration: ``{"run": {key: value}, "subtasks": {name: {key: value}}}``.
 
     Keys are ``family`` or ``family.arm``; NaN marks an absent value. ``clutch=False``: the clutch is not
     recorded (``clutch_uses`` absent); it is also absent for a run whose importer filled every arm's clutch,
-    and a jaw that was filled or is constant counts no transitions (``jaw_*`` absent when no arm has one). Economy of motion of the run is the sum of the subtasks' path
-    lengths over the sum of their straight-line distances (per tip).
+    and a jaw that was filled or is constant counts no transitions (``jaw_*`` absent when no arm has one).
+    Economy of motion of the run is the sum of the subtasks' path lengths over the sum of their
+    straight-line distances (per tip). ``where`` names the run's file in messages.
     """
+    where = where or _where(demo)
     t = np.asarray(demo.t, dtype=np.float64)
     tips = [np.asarray(demo.tip_pos, dtype=np.float64)[:, a] for a in range(len(arms))]
     run = _block(t, tips, arms)
@@ -133,7 +141,7 @@ def run_metrics(demo, subtasks: Sequence[str], arms: Sequence[str], *, clutch: b
     for k, name in enumerate(subtasks):
         s = demo.segment(k)
         if s.stop - s.start < 1:
-            raise LapsimError(f"{_where(demo)}: field 'label' has no sample of subtask {k} ({name!r})")
+            raise LapsimError(f"{where}: field 'label' has no sample of subtask {k} ({name!r})")
         # a subtask's stretch runs to the first sample of the next one, so the stretches tile the run
         stop = min(s.stop + 1, len(t))
         per[name] = _block(t[s.start:stop], [p[s.start:stop] for p in tips], arms)
@@ -353,8 +361,8 @@ def assess(reference, trainee, *, model: bool = True, gmr: bool = True, n_compon
             W[k] = (float(w), W[k][1], W[k][2])
     arms, subtasks = tuple(reference.arms), tuple(reference.subtasks)
     clutch = any(bool(np.any(d.clutch)) for d in list(reference) + list(trainee))
-    ref = [run_metrics(d, subtasks, arms, clutch=clutch) for d in reference]
-    tr = [run_metrics(d, subtasks, arms, clutch=clutch) for d in trainee]
+    ref = [run_metrics(d, subtasks, arms, clutch=clutch, where=_file(reference, d)) for d in reference]
+    tr = [run_metrics(d, subtasks, arms, clutch=clutch, where=_file(trainee, d)) for d in trainee]
     mm = ModelMetrics(reference, n_components=n_components, folds=folds, dtw_samples=dtw_samples, gmr=gmr) \
         if model else None
     if mm is not None:
