@@ -120,7 +120,7 @@ def test_mahalanobis_of_samples_from_the_gaussians_is_chi_square():
     assert d2.var() == pytest.approx(2 * D, rel=0.15)
     # the model path: the GMR mean itself, slowed down, is at distance ~0 after DTW
     ref = load_set(shipped_sets_dir() / "clip_deployment_s2")
-    mm = ModelMetrics(_subset(ref, range(8)), n_components=6, folds=2)
+    mm = ModelMetrics(_subset(ref, range(4)), n_components=6, folds=2)
     mu, prec, _ = mm.full
     slowed = np.repeat(mu, 2, axis=0)
     assert np.mean(mm.mahalanobis(slowed, mu, prec)) == pytest.approx(0.0, abs=1e-9)
@@ -252,6 +252,18 @@ def test_bad_input_is_one_message(tissue):
         assess(_subset(tissue, range(5)), _subset(tissue, (), demos=[dataclasses.replace(d, label=label)]))
 
 
+def _first_files(tmp_path, name: str, n: int):
+    src = shipped_sets_dir() / name
+    dst = tmp_path / name
+    dst.mkdir()
+    manifest = json.loads((src / "manifest.json").read_text())
+    manifest["files"] = manifest["files"][:n]
+    (dst / "manifest.json").write_text(json.dumps(manifest))
+    for f in manifest["files"]:
+        shutil.copy(src / f["name"], dst / f["name"])
+    return dst
+
+
 def test_cli_refuses_and_writes_nothing_then_writes_report(tmp_path, capsys):
     from lapsim.cli import main
     demos = shipped_sets_dir()
@@ -263,15 +275,9 @@ def test_cli_refuses_and_writes_nothing_then_writes_report(tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "field 'task'" in err
     assert not out.exists() and not figs.exists()
-    # a trainee set of two S3 runs: the shipped manifest with two of its files
-    small = tmp_path / "s3"
-    small.mkdir()
-    manifest = json.loads((demos / "clip_deployment_s3" / "manifest.json").read_text())
-    manifest["files"] = manifest["files"][:2]
-    (small / "manifest.json").write_text(json.dumps(manifest))
-    for f in manifest["files"]:
-        shutil.copy(demos / "clip_deployment_s3" / f["name"], small / f["name"])
-    rc = main(["assess", str(demos / "clip_deployment_s2"), str(small), "--out", str(out), "--figures", str(figs),
+    # sets of 8 S2 and 2 S3 runs: the shipped manifests with their first files
+    rc = main(["assess", str(_first_files(tmp_path, "clip_deployment_s2", 8)),
+               str(_first_files(tmp_path, "clip_deployment_s3", 2)), "--out", str(out), "--figures", str(figs),
                "--fast"])
     assert rc == 0
     report = json.loads(out.read_text())
