@@ -304,3 +304,21 @@ def test_what_an_import_filled_is_absent_not_zero(tissue):
     assert math.isnan(m["jaw_openings"]) and math.isnan(m["clutch_uses"])
     m = run_metrics(d, tissue.subtasks, tissue.arms, clutch=True)["run"]
     assert m["clutch_uses"] == 0 and m["jaw_openings"] >= 1
+
+
+def test_weights_are_checked_and_change_the_score(tissue):
+    ref, tr = _subset(tissue, range(6)), _subset(tissue, (6, 7))
+    with pytest.raises(LapsimError, match="unknown metric 'speed'"):
+        assess(ref, tr, model=False, weights={"speed": 1.0})
+    with pytest.raises(LapsimError, match="must be a finite number >= 0"):
+        assess(ref, tr, model=False, weights={"completion_time": -1})
+    only_time = {k: 0.0 for k in ("path_length", "economy_of_motion", "mean_speed", "log_jerk", "idle_time",
+                                  "idle_ratio", "clutch_uses", "bimanual_dexterity", "jaw_openings",
+                                  "error_events", "events")}
+    report = assess(ref, tr, model=False, weights=only_time)
+    # time alone: S is the time z, so the score is that z standardised by the reference's own LOO spread
+    r = report["runs"][0]
+    S = r["metrics"]["completion_time"]["z"]
+    ref_ = report["reference"]
+    assert r["score"] == pytest.approx((S - ref_["combined_mean"]) / ref_["combined_sd"])
+    assert report["definitions"]["model"]["used"] is False and "dtw_distance" not in r["metrics"]

@@ -358,6 +358,8 @@ def assess(reference, trainee, *, model: bool = True, gmr: bool = True, n_compon
         for k, w in weights.items():
             if k not in W:
                 raise LapsimError(f"weights: unknown metric {k!r} (known: {', '.join(W)})")
+            if not (isinstance(w, (int, float)) and math.isfinite(w) and w >= 0):
+                raise LapsimError(f"weights: the weight of {k!r} must be a finite number >= 0, got {w!r}")
             W[k] = (float(w), W[k][1], W[k][2])
     arms, subtasks = tuple(reference.arms), tuple(reference.subtasks)
     clutch = any(bool(np.any(d.clutch)) for d in list(reference) + list(trainee))
