@@ -252,3 +252,38 @@ def test_a_bundle_of_another_task_is_refused_naming_both(learned, capsys):
     assert main(["replay", str(path), "--scene", "laptrainer_clip_deployment", "--n", "0", "--no-progress"]) == 2
     err = capsys.readouterr().err
     assert "a whole-task model of task 'tissue_division'" in err and "task 'clip_deployment'" in err
+
+
+def test_an_arm_that_never_moves_gets_no_part_and_counts_as_covered(recorded_set, learned, tmp_path):
+    """As psm2 in the da Vinci pin transfer: a GMR of a still arm has no motion to model; the bundle lists the
+    arm in still_arms, and a replay (which holds it) does not count it as missing."""
+    import copy
+    import dataclasses
+
+    from lapsim.commands.learn import _learn_gmr
+    from lapsim.commands.learn_task import fit_task_model, still_arms
+    from lapsim.replay.sources import coverage_gaps, load_models
+    from lapsim.tasks import get_task
+
+    ds = copy.copy(recorded_set(TASK, 3))
+    assert still_arms(ds) == []
+    cols = [i for i, n in enumerate(ds.joint_names) if n.startswith("right/")]
+    hold = np.asarray(ds.demos[0].qpos)[0, cols]
+    demos = []
+    for d in ds.demos:
+        q, jaw = np.array(d.qpos), np.array(d.jaw)
+        q[:, cols] = hold
+        jaw[:, d.arm_index("right")] = 0.1
+        demos.append(dataclasses.replace(d, qpos=q, jaw=jaw))
+    ds.demos = demos
+    assert still_arms(ds) == ["right"]
+    bundle, extra, _, _ = fit_task_model(ds, "gmr", _learn_gmr, space=None, primitives=None, pca=True, seed=0,
+                                         timings={}, want_figures=False, params={})
+    assert [p.arm for p in bundle.parts] == ["left"] and extra["still_arms"] == ["right"]
+    bundle.save(tmp_path / "b.npz")
+    back = load(tmp_path / "b.npz")
+    assert back.still_arms == ["right"] and back.covered() == {("left", None)}
+    task = get_task(TASK)
+    assert coverage_gaps(load_models([tmp_path / "b.npz"]), task) == []
+    _, _, singles = learned["gmr"]
+    assert coverage_gaps(load_models([singles[("left", None)]]), task) == ["arm right"]

@@ -5,6 +5,8 @@ per-subtask fit of :mod:`lapsim.commands.learn` and written as one
 
 - ``gmr``: one GMR per arm over the whole demonstrations (what ``--arm A`` fits, for every arm);
 - ``keypoints``: one key-point model per arm (``--arm A``, for every arm), with the set's mean jaw of that arm;
+- for both, an arm that never moves in any demonstration (:func:`still_arms`: the da Vinci pin transfer's
+  psm2) gets no part; the bundle lists it in ``still_arms`` and a replay holds it where it starts;
 - ``average``: one curve average per subtask and arm (``--arm A --subtask K``, for every pair), each with the
   set's mean jaw of that arm over that subtask (the jaw :func:`lapsim.replay.builders.mean_jaw_profile`
   gives a replay with ``--demos``), so the file replays without the set.
@@ -20,7 +22,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 
-__all__ = ["TASK_METHODS", "fit_task_model", "task_summary_lines", "part_csv_paths"]
+__all__ = ["TASK_METHODS", "fit_task_model", "task_summary_lines", "part_csv_paths", "still_arms"]
 
 #: the methods whose default output is a whole-task bundle
 TASK_METHODS = ("gmr", "keypoints", "average")
@@ -37,10 +39,30 @@ def part_csv_paths(csv_path: Path, ds, method: str) -> list[Path]:
     return [csv_path.with_name(f"{stem}_{_tag(arm, k)}{suffix}") for arm, k in _parts(ds, method)]
 
 
+def still_arms(ds) -> list[str]:
+    """Arms whose joints (jaw included) hold the same values in every sample of every demonstration (the
+    da Vinci pin transfer's psm2): a GMR or key-point part of such an arm has no motion to model, and a replay
+    holds it where it starts. The test is GMR's own constant-dimension test on the arm's columns."""
+    import numpy as np
+
+    out = []
+    for arm in ds.arms:
+        cols = [i for i, n in enumerate(ds.joint_names) if str(n).split("/", 1)[0] == arm]
+        x = np.concatenate([np.asarray(d.qpos, dtype=np.float64)[:, cols] for d in ds.demos], axis=0)
+        jaw = np.concatenate([np.asarray(d.jaw, dtype=np.float64)[:, d.arm_index(arm)] for d in ds.demos])[:, None]
+        x = np.concatenate([x, jaw], axis=1)
+        span = np.abs(x).max(axis=0)
+        if np.all(x.std(axis=0) <= 1e-12 * np.maximum(span, 1.0)):
+            out.append(arm)
+    return out
+
+
 def _parts(ds, method: str) -> list[tuple[str, int | None]]:
     if method == "average":
         return [(arm, k) for k in range(len(ds.subtasks)) for arm in ds.arms]
-    return [(arm, None) for arm in ds.arms]
+    still = still_arms(ds)
+    moving = [arm for arm in ds.arms if arm not in still]
+    return [(arm, None) for arm in (moving or ds.arms)]  # every arm still: the fit says there is no motion
 
 
 def fit_task_model(ds, method: str, fit: Callable, **kw) -> tuple[Any, dict, list, dict]:
@@ -72,17 +94,20 @@ def fit_task_model(ds, method: str, fit: Callable, **kw) -> tuple[Any, dict, lis
                         "kind": type(model).model_kind, "jaw": jaw is not None, "report": extra,
                         "timings_s": sub_timings})
     timings["fit"] = total_fit
+    still = sorted(set(ds.arms) - {p.arm for p in parts})
     bundle = TaskModel(parts, task=ds.task, robot=ds.robot, rate=float(ds.rate), method=method, arms=list(ds.arms),
-                       subtasks=list(ds.subtasks))
+                       subtasks=list(ds.subtasks), still_arms=still)
     extra = {"form": "task_model", "model_kind": TaskModel.model_kind, "arms": list(ds.arms),
-             "subtasks": list(ds.subtasks), "n_parts": len(parts), "parts": reports}
+             "subtasks": list(ds.subtasks), "still_arms": still, "n_parts": len(parts), "parts": reports}
     return bundle, extra, csvs, figs
 
 
 def task_summary_lines(rep: dict) -> list[str]:
     """The printed lines of a bundle's report (after the first)."""
     out = [f"  whole-task model: {rep['n_parts']} parts ({rep['method']}) covering arms {', '.join(rep['arms'])}"
-           + (f" and subtasks 0..{len(rep['subtasks']) - 1}" if rep["method"] == "average" else "")]
+           + (f" and subtasks 0..{len(rep['subtasks']) - 1}" if rep["method"] == "average" else "")
+           + (f"; arm(s) {', '.join(rep['still_arms'])} never move in the demonstrations and hold their pose"
+              if rep.get("still_arms") else "")]
     for p in rep["parts"]:
         r = p["report"]
         where = p["arm"] + ("" if p["subtask"] is None else f", subtask {p['subtask']['index']} "

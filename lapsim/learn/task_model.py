@@ -15,7 +15,8 @@ pickled):
 - part ``i``'s own arrays (exactly those its own ``save`` writes) under the names ``p{i}.{field}``, and its jaw
   profile, when it has one, as ``jaw{i}``;
 - the JSON header's meta: ``task``, ``robot``, ``rate``, ``method``, ``arms`` and ``subtasks`` (the set's
-  names) the bundle was learned for, and ``parts``: one entry per part, ``{"arm", "subtask"
+  names) the bundle was learned for, ``still_arms`` (arms that never move in the demonstrations, so have no
+  GMR / key-point part: a replay holds them where they start), and ``parts``: one entry per part, ``{"arm", "subtask"
   (index or null: the whole demonstration), "kind" (the part's model kind), "jaw" (true/false), "meta" (the
   part's own header meta)}``.
 
@@ -66,8 +67,9 @@ class TaskModel:
 
     def __init__(self, parts: Sequence[TaskPart] = (), *, task: str | None = None, robot: str | None = None,
                  rate: float | None = None, method: str | None = None, arms: Sequence[str] = (),
-                 subtasks: Sequence[str] = ()):
+                 subtasks: Sequence[str] = (), still_arms: Sequence[str] = ()):
         self.parts = list(parts)
+        self.still_arms = list(still_arms)  # arms that never move in the demonstrations: no part, a replay holds them
         self.task, self.robot, self.rate, self.method = task, robot, rate, method
         self.arms, self.subtasks = list(arms), list(subtasks)
         self.meta_: dict = {}
@@ -115,7 +117,8 @@ class TaskModel:
                 entries.append({"arm": str(part.arm), "subtask": None if part.subtask is None else int(part.subtask),
                                 "kind": kind, "jaw": part.jaw is not None, "meta": part_meta})
         meta = {"task": self.task, "robot": self.robot, "rate": self.rate, "method": self.method,
-                "arms": list(self.arms), "subtasks": list(self.subtasks), "parts": entries}
+                "arms": list(self.arms), "subtasks": list(self.subtasks), "still_arms": list(self.still_arms),
+                "parts": entries}
         return save_model(path, self.model_kind, arrays, json_ready(meta, nonfinite="raise", where="TaskModel"))
 
     @classmethod
@@ -140,7 +143,7 @@ class TaskModel:
         if rate is not None and (isinstance(rate, bool) or not isinstance(rate, (int, float)) or not rate > 0
                                  or not np.isfinite(rate)):
             raise LapsimError(f"{what}: field 'rate' must be a positive number or null, got {rate!r}")
-        for key in ("arms", "subtasks"):
+        for key in ("arms", "subtasks", "still_arms"):
             v = meta.get(key, [])
             if not isinstance(v, list) or not all(isinstance(x, str) for x in v):
                 raise LapsimError(f"{what}: field {key!r} must be a list of names")
@@ -181,7 +184,10 @@ class TaskModel:
         unused = sorted(set(arrays) - used)
         if unused:
             raise LapsimError(f"{what}: field {unused[0]!r} belongs to no part listed in field 'parts'")
+        moving = sorted({p.arm for p in parts} & set(meta.get("still_arms", [])))
+        if moving:
+            raise LapsimError(f"{what}: field 'still_arms' names arm {moving[0]!r}, which has a part")
         out = cls(parts, task=meta.get("task"), robot=meta.get("robot"), rate=rate, method=meta.get("method"),
-                  arms=meta.get("arms", []), subtasks=meta.get("subtasks", []))
+                  arms=meta.get("arms", []), subtasks=meta.get("subtasks", []), still_arms=meta.get("still_arms", []))
         out.meta_ = meta
         return out

@@ -121,6 +121,7 @@ def coverage_gaps(models: Iterable[Any], task) -> list[str]:
                               f"task {task.name!r}")
         parts = [(p.model, f"{where}: part {i}") for i, p in enumerate(model.parts)] \
             if type(model).model_kind == "task_model" else [(model, where)]
+        arms_seen.update(getattr(model, "still_arms", None) or [])  # a whole-task model's arms that hold still
         for m, w in parts:
             arms = _arms_of(m, w)
             arms_seen.update(arms)
