@@ -157,7 +157,8 @@ def summary_lines(rep: dict) -> list[str]:
                    f"{r['n']}, false {r['n_false']}, missed {r['n_missed']}, mean delay {r['mean_delay']}")
     for k in ("report", "trajectory_csv"):
         if rep["outputs"].get(k):
-            out.append(f"  {k.replace('_', ' ')}: {rep['outputs'][k]}")
+            v = rep["outputs"][k]
+            out.append(f"  {k.replace('_', ' ')}: {', '.join(v) if isinstance(v, list) else v}")
     if rep["outputs"].get("figures"):
         out.append(f"  figures: {', '.join(rep['outputs']['figures'])}")
     return out
