@@ -1,7 +1,10 @@
 """``lapsim reproduce EXPERIMENT``: the papers' result tables rebuilt beside the papers' own figures.
 
-- :mod:`~lapsim.commands.reproduce.learning`: ``gmm-table`` (the trainer paper's Tables 1-2) and
-  ``keypoints`` (the key-point paper's Fig. 4/5 and Table 1);
+- :mod:`~lapsim.commands.reproduce.gmm_table`: ``gmm-table`` (the trainer paper's Tables 1-2: Eq. 14 over
+  cross-validation folds, K held equal, paired verdicts);
+- :mod:`~lapsim.commands.reproduce.keypoints_table`: ``keypoints`` (the key-point paper's Fig. 4/5 and Table 1);
+- :mod:`~lapsim.commands.reproduce.learning`: the registry of those two (``EXPERIMENTS``) and their public names;
+  :mod:`~lapsim.commands.reproduce._common`: what they share;
 - :mod:`~lapsim.commands.reproduce.hmc_table`: ``hmc-table`` (the HMC paper's Table III).
 """
 
