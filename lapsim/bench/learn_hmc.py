@@ -1,8 +1,10 @@
 """Benchmarks of the human-machine collaboration models (paper 002): the completion recognizer's online
 update beside the naive peer (hmmlearn's ``score`` recomputed on the growing prefix), and the DTW temporal
 curve averaging beside tslearn's DBA (``dtw_barycenter_averaging``) on the same curves, with how each cost
-grows with the number and the length of the demonstrations. Synthetic seeded data; rows
-``{"name", "seconds", "peer", "peer_seconds", "n", "notes"}``.
+grows with the number and the length of the demonstrations, and on 25 human-like curves of 2 000-6 000 samples
+(``--quick``: 200-600) with both mean DTW-RMSE scores relative to the linear-time mean (keys ``score``,
+``peer_score``) and the distances to the known template. Synthetic seeded data; rows
+``{"name", "seconds", "peer", "peer_seconds", "n", "notes"}`` (+ the scores on the generated-set row).
 """
 
 from __future__ import annotations
@@ -154,9 +156,57 @@ def _averaging_rows(quick: bool) -> list[dict]:
             "notes": (f"{model.n_iter_} iterations, converged={model.converged_}; RMS distance of the average to the "
                       f"true curve: ours {err * 1e3:.3f} mm"
                       + ("" if peer_err is None else f", DBA {peer_err * 1e3:.3f} mm")
-                      + "; cost ~ iterations x M x T^2 (one DTW per curve per iteration)"),
+                      + "; cost ~ steps x M x 2 band min(T, align_samples)^2 (one banded DTW per curve per step)"),
         })
+    rows.append(_generated_averaging_row(quick, dtw_barycenter_averaging))
     return rows
+
+
+def _generated_averaging_row(quick: bool, dba) -> dict:
+    """25 human-like curves (lapsim.learn.synthetic, 3-D, lengths n * [0.5, 1.5]: 2 000-6 000 samples in the full
+    run) averaged by CurveAverager and by tslearn's DBA on the same curves, with the mean DTW-RMSE of each
+    against the curves relative to the linear-time mean's (lapsim.learn.metrics), and the DTW-RMSE to the
+    generator's known template."""
+    from lapsim.learn.averaging import CurveAverager
+    from lapsim.learn.metrics import dtw_rmse, linear_time_mean, mean_dtw_rmse
+    from lapsim.learn.synthetic import make_demonstrations
+
+    n, m = (400, 25) if quick else (4000, 25)
+    dba_iter = 10 if quick else 3  # DBA costs ~30 s per iteration on the full set (one full DTW per curve)
+    s = make_demonstrations(n_demos=m, n_dims=3, n_samples=n, length_spread=0.5, seed=0, rate=30.0)
+    lengths = [len(d) for d in s.demos]
+    t0 = time.perf_counter()
+    model = CurveAverager().fit(s.demos)
+    ours_s = time.perf_counter() - t0
+    naive = linear_time_mean(s.demos)
+    base = mean_dtw_rmse(naive, s.demos)
+    ours = mean_dtw_rmse(model.average_, s.demos) / base
+    row = {
+        "name": f"curve averaging {m} x {min(lengths)}-{max(lengths)} (synthetic, 3-D)",
+        "seconds": ours_s, "n": int(sum(lengths)),
+        "score": ours, "template_dtw_rmse": dtw_rmse(model.average_, s.template),
+        "naive_template_dtw_rmse": dtw_rmse(naive, s.template), "naive_dtw_rmse": base,
+        "n_iter": model.n_iter_, "converged": model.converged_, "limit_cycle": model.limit_cycle_,
+        "peer": "tslearn missing", "peer_seconds": None, "peer_score": None, "peer_template_dtw_rmse": None,
+        "peer_max_iter": dba_iter,
+    }
+    notes = (f"DTW-RMSE / linear-time mean's: ours {ours:.3f} ({model.n_iter_} steps, converged="
+             f"{model.converged_})")
+    if dba is not None:
+        t0 = time.perf_counter()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            bary = np.asarray(dba(s.demos, barycenter_size=model.length_, max_iter=dba_iter, tol=1e-5))
+        row["peer_seconds"] = time.perf_counter() - t0
+        row["peer"] = f"tslearn dtw_barycenter_averaging (max_iter={dba_iter})"
+        row["peer_score"] = mean_dtw_rmse(bary, s.demos) / base
+        row["peer_template_dtw_rmse"] = dtw_rmse(bary, s.template)
+        notes += f", DBA {row['peer_score']:.3f}"
+    notes += (f"; DTW-RMSE to the template: ours {row['template_dtw_rmse']:.4f}"
+              + ("" if dba is None else f", DBA {row['peer_template_dtw_rmse']:.4f}")
+              + f", linear mean {row['naive_template_dtw_rmse']:.4f}")
+    row["notes"] = notes
+    return row
 
 
 def run(quick: bool = False) -> list[dict]:
