@@ -287,3 +287,31 @@ def test_an_arm_that_never_moves_gets_no_part_and_counts_as_covered(recorded_set
     assert coverage_gaps(load_models([tmp_path / "b.npz"]), task) == []
     _, _, singles = learned["gmr"]
     assert coverage_gaps(load_models([singles[("left", None)]]), task) == ["arm right"]
+
+
+@pytest.mark.parametrize("method", ["gmr", "keypoints", "average"])
+def test_review_draws_every_part_of_a_bundle(learned, method, tmp_path):
+    """`lapsim review BUNDLE`: one verified recording with each part's entities (averages per subtask)."""
+    from lapsim.review import ReviewRecording, log_model, rrd_entities
+
+    path, _, singles = learned[method]
+    out = tmp_path / f"{method}.rrd"
+    with ReviewRecording(out, verify=True) as r:
+        layout = log_model(r.rec, path)
+    ents = rrd_entities(out)
+    assert "task model" in layout.title and sorted(layout.arms) == ["left", "right"]
+    if method == "gmr":
+        for arm in ("left", "right"):
+            assert ents[f"/plots/joints/{arm}/gmr/mean"]["Scalars:scalars"] > 10
+    elif method == "keypoints":
+        for arm in ("left", "right"):
+            assert any(e.startswith(f"/world/task/keypoints/{arm}") for e in ents)
+    else:
+        drawn = {(a, k) for (a, k) in singles if f"/world/task/average_subtask{k}/{a}" in ents}
+        assert drawn == set(singles)
+    static = [e for e in ents if e.startswith("/world/scene/")]
+    replayed = [e for e in ents if e.startswith("/world/replay/")]
+    if method == "gmr":  # both arms replay their learned joints; the rest of the scene is static
+        assert static and all(any(f"{arm}\\/" in e for e in replayed) for arm in ("left", "right"))
+    else:
+        assert len(static) > 10 and not replayed

@@ -423,7 +423,8 @@ def _log_recognizer(rec, model, path: Path, ds, layout: Layout) -> None:
 
 def log_model(rec, path: str | Path, ds=None, scene=None, n_demos: int | None = 5) -> Layout:
     """A learned model file (see the module docstring); ``ds``: a demonstration set to overlay (its first
-    ``n_demos``) and to run a recognizer on (all of it); ``scene``: a loaded Scene (default: inferred)."""
+    ``n_demos``) and to run a recognizer on (all of it); ``scene``: a loaded Scene (default: inferred). A
+    whole-task model (``task_model``) draws every part: the scene and the set once, then each part's model."""
     from lapsim.learn import load
 
     from lapsim.learn._persist import check_model_robot
@@ -432,13 +433,47 @@ def log_model(rec, path: str | Path, ds=None, scene=None, n_demos: int | None = 
     path = Path(path)
     model = load(path)
     check_model_robot(model, path, {name: (r.arms, r.joints) for name, r in ROBOTS.items()})
+    if model.model_kind == "task_model":
+        return _log_task_model(rec, model, path, ds, scene, n_demos)
+    layout = Layout(arms=list(ds.arms) if ds is not None else [], title=f"{model.model_kind} model {path.name}")
+    return _log_part(rec, model, path, ds, scene, n_demos, layout)
+
+
+def _log_task_model(rec, model, path: Path, ds, scene, n_demos: int | None) -> Layout:
+    layout = Layout(arms=list(ds.arms) if ds is not None else list(model.arms),
+                    title=f"task model {path.name} ({model.method}, {len(model.parts)} parts)")
+    if scene is None:
+        scene = resolve_scene(None, ds, list(model.arms))
+    if ds is not None:
+        layout = _merge(log_demoset(rec, ds, scene=scene, n_demos=n_demos), layout)
+    elif scene is not None:  # the arms a joint-space part replays move; the rest is static
+        joints = [n for part in model.parts for n in (getattr(part.model, "dim_names_", None) or
+                                                       getattr(part.model, "feature_names_", None) or [])
+                  if n in scene.actuated_joint_names]
+        _static_scene(rec, scene, _split_bodies(scene, joints)[1] if joints else set())
+    for part in model.parts:
+        tag = "" if part.subtask is None else f"subtask{int(part.subtask)}"
+        _log_part(rec, part.model, path, None, scene, n_demos, layout, tag=tag, scene_done=True)
+    rec.log("log/events", _rr().TextLog(
+        f"task model {path.name}: {model.method} of task {model.task}, parts "
+        + ", ".join(p.arm + ("" if p.subtask is None else f"/subtask {p.subtask}") for p in model.parts)
+        + (f"; still arms {', '.join(model.still_arms)}" if model.still_arms else ""), level="INFO"), static=True)
+    return layout
+
+
+def _log_part(rec, model, path: Path, ds, scene, n_demos: int | None, layout: Layout, *, tag: str = "",
+              scene_done: bool = False) -> Layout:
+    """One estimator's drawing; ``tag`` names a part's entities (a subtask), ``scene_done``: the scene and the
+    set are drawn already (a part of a task model)."""
     kind = model.model_kind
-    layout = Layout(arms=list(ds.arms) if ds is not None else [], title=f"{kind} model {path.name}")
+    suffix = f"_{tag}" if tag else ""
     if kind == "gmr":
         arm = _arm_of(model.dim_names_, str(path))
         if scene is None:
             scene = resolve_scene(None, ds, [arm])
-        if ds is not None:
+        if scene_done:
+            pass
+        elif ds is not None:
             layout = _merge(log_demoset(rec, ds, scene=scene, n_demos=n_demos), layout)
         elif scene is not None:
             qadr_names = [n for n in model.dim_names_ if n in scene.actuated_joint_names]
@@ -449,38 +484,40 @@ def log_model(rec, path: str | Path, ds=None, scene=None, n_demos: int | None = 
         arm = _arm_name(model.arm, ds, scene)
         if scene is None:
             scene = resolve_scene(None, ds, [arm])
-        layout = _prefix_set(rec, ds, scene, layout, n_demos)
+        if not scene_done:
+            layout = _prefix_set(rec, ds, scene, layout, n_demos)
         avg = model.average_
         rate = model.rate_ or 1.0
-        _log_path(rec, arm, layout, "average", avg[:, :3], avg[:, 3:7] if avg.shape[1] == 7 else None,
-                  np.arange(len(avg)) / float(rate), "average")
+        _log_path(rec, arm, layout, "average" + suffix, avg[:, :3], avg[:, 3:7] if avg.shape[1] == 7 else None,
+                  np.arange(len(avg)) / float(rate), "average" + (f" {tag}" if tag else ""))
         rec.log("log/events", _rr().TextLog(f"averaged motion {path.name}: {model.n_curves_} curves, "
                                             f"{len(avg)} samples, subtask {model.subtask}", level="INFO"), static=True)
     elif kind == "keypoints":
         arm = str(model.arm_) if model.arm_ is not None else "arm0"
         if scene is None:
             scene = resolve_scene(None, ds, [arm])
-        layout = _prefix_set(rec, ds, scene, layout, n_demos)
+        if not scene_done:
+            layout = _prefix_set(rec, ds, scene, layout, n_demos)
         traj = np.asarray(model.generalized_trajectory_, dtype=np.float64)
         t = np.asarray(model.generalized_time_, dtype=np.float64)
         names = list(model.feature_names_ or [f"x{i}" for i in range(traj.shape[1])])
         if model.space_ == "tip":
-            _log_path(rec, arm, layout, "keypoints", traj[:, :3], None, t, "key-point trajectory")
+            _log_path(rec, arm, layout, "keypoints" + suffix, traj[:, :3], None, t, "key-point trajectory")
         else:
             if arm not in layout.arms:
                 layout.arms.append(arm)
-            _series(rec, f"plots/joints/{_part(arm)}/keypoints", traj, np.arange(len(t)), t,
+            _series(rec, f"plots/joints/{_part(arm)}/keypoints{suffix}", traj, np.arange(len(t)), t,
                     [f"{n.split('/', 1)[-1]} key points" for n in names], JOINT_COLORS, width=3.0)
             if scene is not None and all(n in scene.actuated_joint_names for n in names):
-                _replay_joint_model(rec, scene, path, "keypoints", names, traj, t, arm, layout)
-    elif kind == "completion_recognizer":
+                _replay_joint_model(rec, scene, path, "keypoints" + suffix, names, traj, t, arm, layout)
+    elif kind == "completion_recognizer" and not scene_done:
         layout = _prefix_set(rec, ds, scene, layout, n_demos)
         _log_recognizer(rec, model, path, ds, layout)
         if ds is None:
             layout.scene = False
     else:
-        raise LapsimError(f"{path}: field 'kind' is {kind!r}; lapsim review reads gmr, curve_average, keypoints "
-                          "and completion_recognizer models")
+        raise LapsimError(f"{path}: field 'kind' is {kind!r}; lapsim review reads gmr, curve_average, keypoints, "
+                          "completion_recognizer and task_model models")
     return layout
 
 
