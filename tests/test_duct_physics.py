@@ -329,7 +329,16 @@ def test_a_clip_closed_across_the_artery_is_reported_and_stays_on_the_artery():
     assert to_axis < 5e-4  # on the artery, not carried off by the applier
     assert rig.kinds() == ["clip_error"] and rig.warnings() == 0
     scene = SimpleNamespace(events=rig.events)  # the task reads its errors from the events alone
-    assert clip_errors(scene) == [rig.events[0].detail] and not ClipDeployment().success(scene)
+    assert clip_errors(scene) == [rig.events[0].detail]
+    # in a real scene, that event fails the task's criterion (and so its success)
+    from lapsim.sim import load_scene
+
+    real = load_scene("laptrainer_clip_deployment", artery=True)
+    task = ClipDeployment()
+    assert task.criteria(real)["no misplaced clip"]
+    real.events.append(rig.events[0])
+    assert not task.criteria(real)["no misplaced clip"] and not task.success(real)
+    assert "no misplaced clip" in task.failed_criteria(real)
 
 
 @pytest.mark.parametrize("artery", [False, True])
