@@ -18,7 +18,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / "lapsim"
 
-LEAVES = {"lapsim", "errors", "io", "geometry", "preprocess", "report", "demos"}
+LEAVES = {"lapsim", "errors", "io", "geometry", "preprocess", "report", "demos", "limits"}
 ALLOWED: dict[str, set[str]] = {
     "lapsim": {"errors"},
     "__main__": {"cli"},
@@ -27,6 +27,7 @@ ALLOWED: dict[str, set[str]] = {
     "geometry": {"errors"},
     "preprocess": {"errors"},
     "report": {"errors"},
+    "limits": set(),
     "demos": {"lapsim", "errors", "io"},
     "operators": {"errors", "geometry"},
     "sim": LEAVES,

@@ -61,11 +61,11 @@ def test_replay_zero_perturbed_scenes_is_zero():
 
 
 def test_workers_capped_at_the_tasks_and_warned_above_the_cores(capsys):
-    from lapsim.record.recorder import _worker_count
+    from lapsim.limits import bounded_workers
 
-    assert _worker_count(100, 2) == 2 and _worker_count(3, 1) == 1
+    assert bounded_workers(100, 2, "record") == 2 and bounded_workers(3, 1, "record") == 1
     capsys.readouterr()
-    n = _worker_count(10_000, 10_000)
+    n = bounded_workers(10_000, 10_000, "record")
     assert n == 10_000 and "warning" in capsys.readouterr().err
 
 
@@ -172,3 +172,24 @@ def test_npz_reader_says_what_a_file_is(tmp_path):
             load_npz(p)
     with pytest.raises(LapsimError, match="sparse file of zero bytes"):
         load_npz(sparse)
+
+
+def test_orphaned_record_workers_exit_quietly(tmp_path):
+    """The parent of `lapsim record --workers 2` killed: its workers exit without a traceback and stop."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    proc = subprocess.Popen([sys.executable, "-m", "lapsim", "record", "tissue_division", "--n", "4", "--workers",
+                             "2", "--out", str(tmp_path / "set"), "--quiet"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and not list((tmp_path / "set").glob("*")):
+        time.sleep(0.2)  # the set folder appears once the recorder runs (workers start with it)
+    time.sleep(2.0)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait(timeout=30)
+    err = proc.stderr.read().decode()  # EOF only once every worker holding the pipe has exited
+    assert "Traceback" not in err and "BrokenPipeError" not in err, err

@@ -10,7 +10,7 @@ import os
 from pathlib import Path
 
 from lapsim.errors import LapsimError
-from lapsim.commands.limits import MAX_WORKERS, bounded_workers
+from lapsim.limits import MAX_WORKERS, bounded_workers
 from lapsim.io import check_output_path
 from lapsim.replay import (
     ReplayResult, format_table, load_models, make_plan, replay, replay_many, resolve_task, write_report,

@@ -41,6 +41,7 @@ from lapsim.demos import (
 )
 from lapsim.errors import LapsimError
 from lapsim.io import atomic_write_bytes, json_ready
+from lapsim.limits import bounded_workers
 
 Producer = Callable[[int, int], Demonstration]
 
@@ -227,28 +228,22 @@ def _worker_init(parent: int) -> None:
     import threading
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:  # Linux: the kernel ends this worker the moment its parent dies (no write into a closed pipe)
+        import ctypes
 
-    def watch():
+        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL))  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+    if os.getppid() != parent:  # the parent died before the line above
+        os._exit(0)
+
+    def watch():  # elsewhere: a watcher
         while True:
             if os.getppid() != parent:
                 os._exit(0)
             time.sleep(0.5)
 
     threading.Thread(target=watch, daemon=True).start()
-
-
-def _worker_count(workers: int, tasks: int) -> int:
-    n = max(1, min(int(workers), int(tasks)))
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        cores = os.cpu_count() or 1
-    if n > cores:
-        import sys
-
-        print(f"lapsim record: warning: {n} worker processes on {cores} CPU core(s); they will share the cores",
-              file=sys.stderr)
-    return n
 
 
 def _record_into(out: Path, created: bool, v: dict) -> RecordSummary:
@@ -330,7 +325,7 @@ def _record_into(out: Path, created: bool, v: dict) -> RecordSummary:
     todo = (i for i in indices if i not in reusable)  # streamed: nothing allocated in proportion to n
     pool = None
     if workers > 1 and n_success < n:  # started before the progress bar's thread exists
-        workers = _worker_count(workers, n - n_success)
+        workers = bounded_workers(workers, n - n_success, "record")
     if workers > 1 and n_success < n:
         pool = multiprocessing.get_context(mp_context).Pool(processes=workers, initializer=_worker_init,
                                                             initargs=(os.getpid(),))

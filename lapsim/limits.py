@@ -1,4 +1,4 @@
-"""Bounds on the counts a user gives the commands (processes, repetitions), shared by every command."""
+"""Bounds on the counts a user gives (processes, repetitions), shared by the recorder and every command."""
 
 from __future__ import annotations
 
