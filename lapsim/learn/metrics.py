@@ -38,8 +38,8 @@ def _aligned_array(aligned) -> np.ndarray:
     return a
 
 
-def rms_error(mean, aligned, dims: Sequence[int] | None = None) -> float:
-    """Eq. 14: RMS of (generalized - demonstrated) over demonstrations, samples and the chosen dimensions."""
+def _errors(mean, aligned, dims: Sequence[int] | None) -> np.ndarray:
+    """(M, N, d) generalized minus demonstrated, over the chosen dimensions (checked shapes)."""
     a = _aligned_array(aligned)
     mu = np.asarray(mean, dtype=np.float64)
     if mu.shape != a.shape[1:]:
@@ -49,7 +49,12 @@ def rms_error(mean, aligned, dims: Sequence[int] | None = None) -> float:
         err = err[:, :, list(dims)]
     if err.size == 0:
         raise LapsimError("RMS: no dimension selected")
-    return float(np.sqrt(np.mean(err**2)))
+    return err
+
+
+def rms_error(mean, aligned, dims: Sequence[int] | None = None) -> float:
+    """Eq. 14: RMS of (generalized - demonstrated) over demonstrations, samples and the chosen dimensions."""
+    return float(np.sqrt(np.mean(_errors(mean, aligned, dims) ** 2)))
 
 
 def per_dimension_rms(mean, aligned) -> np.ndarray:
@@ -263,15 +268,7 @@ def eq14_rms(mean, aligned, dims: Sequence[int] | None = None) -> float:
     """Eq. 14 as paper 000 writes it: sqrt( 1/(M N) sum_j sum_i ||X_hat_s,i - X_s,i||^2 ), the squared
     Euclidean norm over the chosen dimensions summed, divided by M N only (``rms_error`` also divides by the
     number of dimensions D: the two differ by a factor sqrt(D))."""
-    a = _aligned_array(aligned)
-    mu = np.asarray(mean, dtype=np.float64)
-    if mu.shape != a.shape[1:]:
-        raise LapsimError(f"RMS: generalized trajectory {mu.shape} does not match demonstrations {a.shape[1:]}")
-    err = a - mu[None]
-    if dims is not None:
-        err = err[:, :, list(dims)]
-    if err.size == 0:
-        raise LapsimError("RMS: no dimension selected")
+    err = _errors(mean, aligned, dims)
     return float(np.sqrt(np.sum(err**2) / (err.shape[0] * err.shape[1])))
 
 
