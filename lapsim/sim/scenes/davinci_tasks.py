@@ -98,6 +98,15 @@ def build_pin_transfer(seed: int | None = None, jitter: float | None = None,
                      description="training pod with three pins and four cardinal targets N/E/S/W", tissue=tissue)
 
 
+def _pad_placement(rng: np.random.Generator | None, j: float) -> tuple[tuple[float, float], float]:
+    """A suture pad's centre (m) and yaw (rad) in the task frame: nominal, or jittered by up to ``j`` (the
+    yaw by the angle that moves the pad's ends, 5 cm out, by ``j``)."""
+    if rng is None:
+        return (0.0, 0.0), 0.0
+    center = tuple(rng.uniform(-j, j, 2))
+    return center, float(rng.uniform(-j / 0.05, j / 0.05))
+
+
 def build_running_suture(seed: int | None = None, jitter: float | None = None, thread_segments: int = 12,
                          pass_tolerance: float = 0.004) -> SceneSpec:
     """The running-suture scene (Table II): the pad with three entry/exit pairs, the needle stuck in the
@@ -105,10 +114,7 @@ def build_running_suture(seed: int | None = None, jitter: float | None = None, t
     name = "davinci_running_suture"
     rng, j = _perturbation(seed, jitter, name)
     spec, arms, task_site, frame = _robot()
-    center, yaw = (0.0, 0.0), 0.0
-    if rng is not None:
-        center = tuple(rng.uniform(-j, j, 2))
-        yaw = float(rng.uniform(-j / 0.05, j / 0.05))
+    center, yaw = _pad_placement(rng, j)
     pad = props.add_suture_pad(spec, frame, center=center, yaw=yaw)
     pos, quat = props.needle_park_pose(pad)
     needle = props.add_needle(spec, frame, pos=pos, quat=quat)
@@ -189,10 +195,7 @@ def build_running_suture_tissue(seed: int | None = None, jitter: float | None = 
     name = "davinci_running_suture_tissue"
     rng, j = _perturbation(seed, jitter, name)
     spec, arms, task_site, frame = _robot()
-    center, yaw = (0.0, 0.0), 0.0
-    if rng is not None:
-        center = tuple(rng.uniform(-j, j, 2))
-        yaw = float(rng.uniform(-j / 0.05, j / 0.05))
+    center, yaw = _pad_placement(rng, j)
     pad = suture.add_foam_pad(spec, frame, center=center, yaw=yaw)
     pos, quat = suture.stitch_needle_pose(pad, 0)
     pos = pos + np.array([0.0, 0.0, TISSUE_PARK_LIFT])
