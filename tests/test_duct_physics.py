@@ -9,7 +9,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 import pytest
-from test_tissue import DT, Rig, _duct_direction
+from test_tissue import DT, Rig, _duct_direction, clip_on_duct
 
 from lapsim.errors import LapsimError
 from lapsim.sim import proxies, tissue
@@ -175,19 +175,7 @@ def test_without_retraction_the_stumps_keep_their_length_and_reset_restores_the_
 def _clip_rig(squeeze=proxies.CLIP_SQUEEZE, bending=None):
     ss = build_clip_deployment(clip_squeeze=squeeze, duct_bending=bending)
     rig = Rig(ss)
-    hold_body = rig.m.body(ss.tissue["hold_body"]).id
-    rig.grasp("left", lambda: rig.d.xpos[hold_body].copy())
-    lift = rig.d.xpos[hold_body].copy()
-    rig.go("left", lift + [-0.004, -0.004, 0.008], handle=0.0)
-    rig.run(0.4)
-    aim = rig.world(ss.tissue["clip_point"])
-
-    def on_duct():
-        k, t, _ = rig.duct.nearest_link(rig.d, aim)
-        p = rig.duct.points(rig.d)
-        return p[k] + t * (p[k + 1] - p[k])
-
-    rig.straddle("right", on_duct, _duct_direction(rig, aim))
+    aim, lift = clip_on_duct(rig, ss)
     assert rig.kinds() == ["grasp", "clip"]
     rig.set("right", handle=0.9)
     rig.go("right", rig.site("right/grasp") + [0.015, -0.01, 0.02], handle=0.9)

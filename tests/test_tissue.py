@@ -299,12 +299,11 @@ def test_cut_duct_ends_separate_under_the_graspers_pull():
     assert rig.warnings() == 0
 
 
-def test_clip_stays_where_it_was_applied():
-    ss = build_clip_deployment()
-    rig = Rig(ss)
+def clip_on_duct(rig: Rig, ss) -> tuple[np.ndarray, np.ndarray]:
+    """Clip deployment by hand: the left grasper holds the wall and lifts it, the applier straddles the duct
+    at the scene's clip point and closes. Returns the aim and the hold point before the lift (world)."""
     hold_body = rig.m.body(ss.tissue["hold_body"]).id
     rig.grasp("left", lambda: rig.d.xpos[hold_body].copy())
-    assert rig.kinds() == ["grasp"]
     lift = rig.d.xpos[hold_body].copy()
     rig.go("left", lift + [-0.004, -0.004, 0.008], handle=0.0)
     rig.run(0.4)
@@ -316,6 +315,13 @@ def test_clip_stays_where_it_was_applied():
         return p[k] + t * (p[k + 1] - p[k])
 
     rig.straddle("right", on_duct, _duct_direction(rig, aim))
+    return aim, lift
+
+
+def test_clip_stays_where_it_was_applied():
+    ss = build_clip_deployment()
+    rig = Rig(ss)
+    _, lift = clip_on_duct(rig, ss)
     assert rig.kinds() == ["grasp", "clip"]
     ev = rig.events[-1]
     fields = dict(kv.split("=") for kv in ev.detail.split())
