@@ -103,7 +103,7 @@ def test_gmm_table_invariants_and_folds(gmm):
             assert e["kmeans"]["K"] == e["adaptive"]["K"]  # k-means with the same K
             assert e["fixed"]["h0"] == e["adaptive"]["h0"]  # fixed bandwidth with the same h0
             assert e["fixed_eqk"]["K_target"] == e["adaptive"]["K"] == e["adaptive_no_pca_eqk"]["K_target"]
-            assert 1 <= e["fixed_eqk"]["n_fits"] <= 1 + 5
+            assert e["fixed_eqk"]["n_fits"] in range(1, 1 + 5 + 1)  # the first fit and at most 5 more
     assert sorted(held) == list(range(6))  # every demonstration held out exactly once
     # the verdicts are paired_comparison of the per-fold numbers they summarise
     for block, pairs in (("own_k", {"adaptive < fixed": ("adaptive", "fixed")}),

@@ -107,6 +107,13 @@ def _pad_placement(rng: np.random.Generator | None, j: float) -> tuple[tuple[flo
     return center, float(rng.uniform(-j / 0.05, j / 0.05))
 
 
+def _suture_tissue(layout: dict, pad, needle, thread, arms, park, seed, j: float) -> dict:
+    """The ``tissue`` of a suture scene: the pad's marks, the needle, the thread, the park and the arms."""
+    return {"pad": layout, "entry": layout["entry"], "exit": layout["exit"], "start": layout["start"],
+            "end": layout["end"], "park": park, "surface_z": pad.surface_z, "needle": needle.as_dict(),
+            "thread": thread.as_dict(), "right_arm": arms[0], "left_arm": arms[1], "seed": seed, "jitter": j}
+
+
 def build_running_suture(seed: int | None = None, jitter: float | None = None, thread_segments: int = 12,
                          pass_tolerance: float = 0.004) -> SceneSpec:
     """The running-suture scene (Table II): the pad with three entry/exit pairs, the needle stuck in the
@@ -138,22 +145,8 @@ def build_running_suture(seed: int | None = None, jitter: float | None = None, t
     proxies.append(NeedlePassSpec(needle_body=needle.body, tip_site=needle.tip_site, entry_sites=pad.entry_sites,
                                   exit_sites=pad.exit_sites, tolerance=pass_tolerance))
     layout = pad.as_dict()
-    tissue = {
-        "pad": layout,
-        "entry": layout["entry"],
-        "exit": layout["exit"],
-        "start": layout["start"],
-        "end": layout["end"],
-        "park": layout["park"],
-        "surface_z": pad.surface_z,
-        "needle": needle.as_dict(),
-        "thread": thread.as_dict(),
-        "right_arm": arms[0],
-        "left_arm": arms[1],
-        "pass_tolerance": float(pass_tolerance),
-        "seed": seed,
-        "jitter": j,
-    }
+    tissue = _suture_tissue(layout, pad, needle, thread, arms, layout["park"], seed, j)
+    tissue["pass_tolerance"] = float(pass_tolerance)
     return SceneSpec(name=name, robot="davinci", arms=arms, spec=spec, proxies=proxies, task_frame=task_site,
                      description="suture pad with three entry/exit pairs, a needle and a thread", tissue=tissue)
 
@@ -211,22 +204,8 @@ def build_running_suture_tissue(seed: int | None = None, jitter: float | None = 
     proxies.append(add_needle_park(spec, needle.body, pad.base_body))
     proxies.append(puncture.add_suture_proxy(spec, pad, thread, needle_body=needle.body, tip_site=needle.tip_site,
                                              needle_radius=needle.radius, needle_arc=needle.arc))
-    layout = pad.as_dict()
-    tissue = {
-        "pad": layout,
-        "entry": layout["entry"],
-        "exit": layout["exit"],
-        "start": layout["start"],
-        "end": layout["end"],
-        "park": {"pos": [float(v) for v in pos], "quat": [float(v) for v in quat]},
-        "surface_z": pad.surface_z,
-        "needle": needle.as_dict(),
-        "thread": thread.as_dict(),
-        "right_arm": arms[0],
-        "left_arm": arms[1],
-        "seed": seed,
-        "jitter": j,
-    }
+    tissue = _suture_tissue(pad.as_dict(), pad, needle, thread, arms,
+                            {"pos": [float(v) for v in pos], "quat": [float(v) for v in quat]}, seed, j)
     return SceneSpec(name=name, robot="davinci", arms=arms, spec=spec, proxies=proxies, task_frame=task_site,
                      description="physical suture: foam pad with an incision, needle puncture, thread through the stitches",
                      tissue=tissue)
