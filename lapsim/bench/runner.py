@@ -71,3 +71,20 @@ def run_benchmarks(suite: str = "all", out: str = "bench-results.json", quick: b
     atomic_write_json(out, result)
     print(f"wrote {out}")
     return status
+
+
+def run_learn_real(data, out: str, fetch: bool = False, shapes=None, jigsaws: bool = False) -> int:
+    """``lapsim bench learn-real`` (:mod:`lapsim.bench.learn_real`): rows as they come, a summary, ``out``.
+    Exit status 1 when a row misses the issue's bar (<= 0.95 and below the best single demonstration)."""
+    from lapsim.bench import learn_real
+
+    result: dict = {"machine": _machine(), "started": time.strftime("%Y-%m-%dT%H:%M:%S")}
+    rows = learn_real.run_real(data, fetch=fetch, shapes=shapes, jigsaws=jigsaws)
+    print()
+    print("Relative score (mean DTW-RMSE / the linear-time mean's) per set and method")
+    summ = learn_real.summary(rows)
+    print_table(summ, ["set", "method", "shapes", "min", "median", "max", "ok", "beats_best"])
+    result["learn_real"] = {"rows": rows, "summary": summ}
+    atomic_write_json(out, result)
+    print(f"wrote {out}")
+    return 0 if all(r["ok"] for r in rows) else 1

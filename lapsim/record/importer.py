@@ -39,14 +39,15 @@ from lapsim.demos import (
 )
 from lapsim.errors import LapsimError
 from lapsim.io import atomic_write_bytes, load_json
-from lapsim.record.csvcells import check_out_dir, check_rate_agrees, exact_times, strict_float
+from lapsim.record.csvcells import RATE_TOLERANCE, check_out_dir, check_rate_agrees, exact_times, strict_float
+from lapsim.record.resample import resample_demo
 
 _LENGTH = {"m": 1.0, "cm": 1e-2, "mm": 1e-3}
 _ANGLE = {"rad": 1.0, "deg": math.pi / 180.0}
 _TIME = {"s": 1.0, "ms": 1e-3, "us": 1e-6}
 _MISSING = {"", "nan", "na", "n/a", "null", "none", "-"}
 _TOP_KEYS = {"task", "robot", "rate", "time", "subtasks", "automatable", "label", "subject", "seed", "success",
-             "length_unit", "angle_unit", "arms", "description"}
+             "length_unit", "angle_unit", "arms", "description", "header"}
 _ARM_KEYS = {"joints", "joint_velocities", "tip_position", "tip_orientation", "jaw", "tip_linear_velocity",
              "tip_angular_velocity", "master_position", "master_orientation", "clutch"}
 MAX_CSV_BYTES = 2**30  # one log file
@@ -124,9 +125,10 @@ class _Mapping:
                 raise LapsimError(f"{w}: field 'label' must be a column name or {{\"column\": ..., \"first\": 0}}")
         self.subject = raw.get("subject", "imported")
         self.seed = raw.get("seed")
-        self.success = raw.get("success", True)
-        if not isinstance(self.success, bool):
-            raise LapsimError(f"{w}: field 'success' must be a boolean")
+        self.success, self.header = raw.get("success", True), raw.get("header", True)
+        for key in ("success", "header"):
+            if not isinstance(getattr(self, key), bool):
+                raise LapsimError(f"{w}: field {key!r} must be a boolean")
         arms = raw["arms"]
         if not isinstance(arms, dict) or not arms:
             raise LapsimError(f"{w}: field 'arms' must be an object with one entry per arm")
@@ -247,9 +249,11 @@ class _Mapping:
 # the CSV
 
 class _Table:
-    """The header and rows of a CSV log; columns are parsed on demand, with messages naming line and column."""
+    """The header and rows of a CSV log; columns are parsed on demand, with messages naming line and column.
+    ``header=False``: no header row, the columns are named by their number from 1 (a JIGSAWS kinematics file);
+    cells are split on commas, semicolons or tabs (whichever the first row holds most of), else on whitespace."""
 
-    def __init__(self, path: Path):
+    def __init__(self, path: Path, header: bool = True):
         self.path = path
         if not path.is_file():
             raise LapsimError(f"{path}: no such file")
@@ -265,13 +269,16 @@ class _Table:
         head = next((ln for ln in lines if ln.strip()), "")
         delimiter = max((",", ";", "\t"), key=head.count)  # comma, or a semicolon/tab export
         try:
-            rows = list(csv.reader(lines, delimiter=delimiter))
+            rows = list(csv.reader(lines, delimiter=delimiter)) if delimiter in head else [ln.split() for ln in lines]
         except csv.Error as exc:
             raise LapsimError(f"{path}: not a readable CSV file ({exc})") from None
         rows = [r for r in rows if any(c.strip() for c in r)]
         if not rows:
-            raise LapsimError(f"{path}: empty file (a header row of column names is needed)")
-        self.header = [h.strip() for h in rows[0]]
+            raise LapsimError(f"{path}: empty file" + (" (a header row of column names is needed)" if header else ""))
+        self.header = [h.strip() for h in rows[0]] if header else [str(j + 1) for j in range(len(rows[0]))]
+        if header and all(strict_float(h) is not None for h in self.header):
+            raise LapsimError(f'{path}: the first row is numbers, not column names; a file without a header row '
+                              f'needs "header": false in the mapping')
         seen = set()
         for h in self.header:
             if not h:
@@ -279,10 +286,11 @@ class _Table:
             if h in seen:
                 raise LapsimError(f"{path}: column {h!r} appears twice in the header")
             seen.add(h)
-        self.rows = rows[1:]
+        self.rows = rows[1:] if header else rows
         for i, r in enumerate(self.rows):
             if len(r) != len(self.header):
-                raise LapsimError(f"{path}: data row {i + 1} has {len(r)} cells, the header has {len(self.header)}")
+                raise LapsimError(f"{path}: data row {i + 1} has {len(r)} cells, the "
+                                  + (f"header has {len(self.header)}" if header else f"first row {len(self.header)}"))
         if len(self.rows) < 2:
             raise LapsimError(f"{path}: holds {len(self.rows)} data row(s); a demonstration needs at least 2")
         self.index = {h: i for i, h in enumerate(self.header)}
@@ -401,7 +409,7 @@ def _labels(table: _Table, m: _Mapping) -> np.ndarray:
 
 
 def _convert(path: Path, m: _Mapping, say: Callable[[str], None]) -> Demonstration:
-    table = _Table(path)
+    table = _Table(path, m.header)
     T = len(table.rows)
     mp = m.path
     if m.time_column is not None:
@@ -638,6 +646,10 @@ def import_csv(csv_path: str | os.PathLike | Sequence[str | os.PathLike], mappin
     joint_names = demos[0].joint_names
     arms = demos[0].arms
     rate_hz = mapping.rate if mapping.rate is not None else float(np.median([d.meta["rate"] for d in demos]))
+    for i, d in enumerate(demos):  # logs each with its own step (LASA: 1000 samples over each duration)
+        if abs(d.meta["rate"] - rate_hz) > RATE_TOLERANCE * rate_hz:
+            say(f"{paths[i].name}: sampled at {d.meta['rate']:g} Hz, resampled to the set's {rate_hz:g} Hz")
+            demos[i] = resample_demo(d, rate_hz)
     payloads = []
     entries = []
     for p, d in zip(paths, demos):

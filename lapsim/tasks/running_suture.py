@@ -1,5 +1,6 @@
-"""The suturing task of the da Vinci paper (Padoy & Hager, Table II): a running suture with three
-needle insertions, performed with both PSMs.
+"""The running suture (Table II of the da Vinci paper) on the physical pad of issue 9: task
+``running_suture_tissue``, not registered yet (see below), beside the geometric ``running_suture``
+(:mod:`lapsim.tasks.running_suture`), whose subtasks, grasps and handovers it shares.
 
 The right tool (RT) is ``psm1`` (it sits on the right of the endoscope's view) and the left tool (LT)
 ``psm2``, as the scene's ``tissue["right_arm"]`` / ``tissue["left_arm"]`` say. Six subtasks, the
@@ -12,168 +13,250 @@ automatable ones (the LT's transport motions) starred in the paper::
     5  Grasp needle (RT) from (LT) Insert needle (RT), grasp it (LT)
     6* Pull thread out (LT), move back to pod end point (LT)
 
-Success (from the physics state): the needle-pass detector saw the needle's tip go in at entry i and
-come out at exit i for i = 0, 1, 2, in that order.
+Not registered: its oracle does not yet reach the 95 % of 50 seeds the tasks promise (``lapsim bench
+tasks`` on it: see the README); the task contract runs every registered task. The scene is
+``davinci_running_suture_tissue`` (issue 9): the tiled foam pad with its 3 mm incision,
+the needle that punctures it (:mod:`lapsim.sim.puncture`: tip first, at 0.7 N, held on its own arc
+by a hinge in the tissue, torn past 3 N or 0.01 N m) and the thread that runs through the stitches'
+holes as they are sewn (:mod:`lapsim.sim.suture`).
+
+Success (from the physics, :meth:`RunningSutureTissue.criteria`): for each stitch i, in order, the thread
+runs through its entry hole and then its exit hole (read from the drawn thread tendon's own path:
+its wrap points, in order, lie on the holes the needle really made, and the stitch is threaded); no
+stitch tore; and each stitch's entry and exit lie within ``HOLE_TOLERANCE`` (3 mm
+horizontally, under a third of a tile's 10 mm) of their marks. The run's report (:meth:`RunningSutureTissue.report`, also in a recording's ``meta``) gives
+per stitch the entry and exit errors (mm), the peak thread tension (N), the gap closure the pulls
+reached and the gap left at the end.
 
 How the needle is driven. Both tools hold the needle in the standard needle-driver grip: the wire
 across the jaws (along the hinge axis), the needle's plane square to the jaws, the RT near the tail,
 the LT near the tip. The needle is inserted by turning it about the axis of its circle, which lies
-along the incision, 9.8 mm above the pad, so that its tip goes down 5 mm before the entry site's
-line and comes up 5 mm before the exit site's (the detector allows 4 mm, here 2 mm are used): the
-RT turns it (a twist about its own jaw axis), the LT takes its tip, the RT lets go, and the LT turns
-it on until the tail is out, pulls the thread and brings the needle, turned round, to the next
-point, where the RT takes it back at its tail. The oracle is closed-loop: each grasp aims at where
-the needle really is, is checked on the grasp proxy and retried after a miss; the pose in which a
-tool really holds the needle is measured after each grasp and every later needle pose is converted
-to a tool pose through it; an insertion that the detector did not see is backed out and redone.
+along the incision, 8.5 mm above the pad, so that the circle runs through the entry and the exit mark
+(14 mm apart): the RT turns it along that planned circle until the tip punctures the entry tile, then
+about the needle's own axis where the tissue's hinge holds it, until the tip is out of the exit tile;
+the LT takes its tip, the RT lets go, and the LT turns it on about its own axis until the tail is out
+(the stitch is done, the thread runs through both holes). The LT then pulls the thread, up and along
+the run, until the stitch's gap has closed (``CLOSED_GAP``) or the thread's tension reaches
+``PULL_TENSION``, and brings the needle, turned round, to the next point, where the RT takes it back at
+its tail; after the last stitch it pulls from the pod end point and holds the run tight. While the
+needle is in the tissue the hand gives way to the tissue's load (:class:`_GivingWay`).
+
+The oracle is closed-loop: each grasp aims at where the needle really is, is checked on the grasp proxy
+and retried after a miss; the pose in which a tool really holds the needle is measured after each grasp
+(and again, against the tool's commanded pose, before each insertion) and every later needle pose is
+converted to a tool pose through it; an insertion that did not puncture the entry tile and come out of
+the exit tile (the suture proxy's stitch state) is backed out and redone; a needle whose tail has not
+left the exit is turned on until it has.
 """
 
 from __future__ import annotations
 
 from typing import Callable, Iterator
 
+import mujoco
 import numpy as np
 
 from lapsim import geometry
 from lapsim.errors import LapsimError
 from lapsim.operators.subjects import Operator
+from lapsim.sim.puncture import SutureProxy
 from lapsim.sim.scene import Scene
-from lapsim.sim.task_proxies import NeedlePassDetector
-from lapsim.tasks.base import Command, Subtask, Task
+from lapsim.tasks.base import Command, Task
 from lapsim.tasks.motion import OracleFailure, Script
-from lapsim.tasks.pin_transfer import grasp_proxy, tip_frame
+from lapsim.tasks.pin_transfer import grasp_proxy
+from lapsim.tasks.running_suture import (HANDOVER_LIFT, NOMINAL, PHI_RT, PSI_HANDOVER, PSI_START, TAIL_CLEAR, UP,
+                                         RunningSuture, _Needle, _Performance)
 
-UP = np.array([0.0, 0.0, 1.0])
-
-JAW_OPEN, JAW_CLOSED = 0.6, 0.05
-HALF_CHORD = 0.005  # half the distance between the tip's way in and way out (m)
-PHI_RT = np.deg2rad(6.0)  # where the RT holds the needle: this far along the arc from the tail
-PHI_LT_FROM_TIP = np.deg2rad(6.0)  # where the LT holds it: this far back from the tip
-PSI_START = np.deg2rad(-150.0)  # tip angle (about the circle's axis, from the across direction) at the start
-PSI_END = np.deg2rad(-16.0)  # ... when the RT has driven it (its tail end just above the pad)
-TAIL_CLEAR = np.deg2rad(14.0)  # the LT turns the needle on until its tail is this far past the exit line
-PSI_HANDOVER = PSI_START  # tip angle in which the LT presents the needle to the RT
-HANDOVER_LIFT = 0.012  # ... this much higher than the insertion start
-APPROACH = 0.010  # grasps come along the jaw axis from this far back
-MAX_ATTEMPTS = 4
-#: room (rad) the roll joint needs for what a tool does after its grasp: {is the RT: room}
-ROLL_NEED = {True: 3.0, False: 4.5}
-
-NOMINAL = {"reach": 1.8, "approach": 0.85, "jaw": 0.35, "lift": 0.8, "to_point": 2.6, "descend": 0.9,
-           "insert": 3.0, "retreat": 0.9, "pull": 2.2, "thread": 1.3, "back": 2.6, "present": 1.3}
+HOLE_TOLERANCE = 0.003  # m: an entry or exit farther than this (horizontally) from its mark fails the stitch (a third of a tile)
+THREAD_ON_HOLE = 0.0005  # m: the drawn thread's wrap point at a hole lies this close to the hole the needle made
+CLOSED_GAP = 0.0003  # m: a pull stops when the incision's gap at the stitch is this narrow ...
+PULL_TENSION = 1.2  # N: ... or the thread's tension reaches this (a stitch shuts at ~0.85 N)
+PULL_REACH = 0.13  # m: the longest pull (the first stitch's needs ~0.11 m of the 0.15 m thread)
+PULL_SPEED = 0.06  # m/s: the pull's nominal speed
+YIELD_FORCE = 5e-5  # m/N per control period: how the hand gives way to the tissue's load on the needle ...
+YIELD_TORQUE = 0.5  # rad/(N m) per control period: ... and to its twist (see _GivingWay)
+YIELD_STEP = 5e-5  # m per control period: the most the hand gives way (5 mm/s; the tiles pressed to their floor are stiff)
+YIELD_FADE = 0.3  # s: the time constant with which the give fades once the needle is out
+PSI_END = np.deg2rad(-22.0)  # tip angle when the RT has driven it (its jaws 4 mm above the pad; the geometric task's -16 deg
+#                               pressed them into the tiles)
 
 
-class _Needle:
-    """The needle's geometry and the poses of the insertion."""
+class _PadNeedle(_Needle):
+    """The needle's geometry on the foam pad: its insertion circle runs through the entry and the exit mark."""
 
     def __init__(self, scene: Scene):
-        t = scene.spec.tissue
-        nd = t["needle"]
-        self.scene = scene
-        self.body = nd["body"]
-        self.r = float(nd["radius"])
-        self.arc = float(nd["arc"])
-        self.entry = [np.asarray(p, float) for p in t["entry"]]
-        self.exit = [np.asarray(p, float) for p in t["exit"]]
-        self.surface = float(t["surface_z"])
-        self.h = float(np.sqrt(self.r ** 2 - HALF_CHORD ** 2))
-
-    def pose(self) -> tuple[np.ndarray, np.ndarray]:
-        """Its circle's centre and orientation (task frame), from the physics state."""
-        return self.scene.body_pose(self.body, matrix=True)
-
-    def point(self, pose, phi: float) -> np.ndarray:
-        c, R = pose
-        return c + R @ np.array([self.r * np.cos(phi), self.r * np.sin(phi), 0.0])
-
-    def axes(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """For suture point i: the across direction a (entry -> exit), the turning axis w = a x up and
-        the centre of the circle of the insertion."""
-        a = self.exit[i] - self.entry[i]
-        a[2] = 0.0
-        a /= np.linalg.norm(a)
-        w = np.cross(a, UP)
-        mid = 0.5 * (self.entry[i] + self.exit[i])
-        mid[2] = self.surface
-        return a, w, mid + self.h * UP
-
-    def insertion_pose(self, i: int, psi: float, lift: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-        """The needle pose whose tip is at angle ``psi`` on the insertion circle of point i."""
-        a, w, c = self.axes(i)
-        beta = psi - self.arc
-        ex = np.cos(beta) * a + np.sin(beta) * UP
-        ey = np.cross(w, ex)
-        return c + lift * UP, np.stack([ex, ey, w], axis=1)
-
-    def tail_exit_psi(self) -> float:
-        """Tip angle at which the tail comes up through the exit line."""
-        return -np.arcsin(self.h / self.r) + self.arc
+        super().__init__(scene)
+        half = 0.5 * float(np.linalg.norm(self.exit[0] - self.entry[0]))
+        self.h = float(np.sqrt(self.r ** 2 - half ** 2))
 
 
-def grip_pose(needle: _Needle, pose, phi: float, side: float, flip: bool = False) -> tuple[np.ndarray, np.ndarray]:
-    """Tip pose holding the needle (at ``pose``) at arc angle ``phi`` in the needle-driver grip: the jaw
-    axis along ``side`` times the needle's normal, the wire along the hinge axis, the moving jaw on
-    the inner side of the circle (``flip``: on the outer side, the tool turned half a turn about its
-    jaw axis)."""
-    c, R = pose
-    radial = R @ np.array([np.cos(phi), np.sin(phi), 0.0])
-    z = side * R[:, 2]
-    y = radial if flip else -radial
-    x = np.cross(y, z)
-    return needle.point(pose, phi), np.stack([x, y, z], axis=1)
+def suture_proxy(scene: Scene):
+    """The scene's suture proxy (:class:`lapsim.sim.puncture.SutureProxy`)."""
+    proxy = next((p for p in scene.proxies if isinstance(p, SutureProxy)), None)
+    if proxy is None:
+        raise LapsimError(f"scene {scene.name!r}: no suture proxy (the running suture needs the physical pad)")
+    return proxy
 
 
-class RunningSuture(Task):
-    name = "running_suture"
-    scene_name = "davinci_running_suture"
+def thread_path(scene: Scene) -> list[np.ndarray]:
+    """The drawn thread's path (world, m): its tendon's wrap points, from the anchor to the needle's swage."""
+    proxy = suture_proxy(scene)
+    d = scene.data
+    k = proxy.stages[proxy.stage]
+    a, n = int(d.ten_wrapadr[k]), int(d.ten_wrapnum[k])
+    pts = d.wrap_xpos.reshape(-1, 3)  # (2 nwrap, 3) points; ten_wrapadr indexes points
+    return [pts[j].copy() for j in range(a, a + n)]
+
+
+class RunningSutureTissue(Task):
+    name = "running_suture_tissue"
+    scene_name = "davinci_running_suture_tissue"
     robot = "davinci"
     rate = 40.0
     control_rate = 100.0
     max_duration = 150.0
-    subtasks = (
-        Subtask("Grasp needle (RT) from pod, move to 1st suture point (RT), Insert needle (RT), grasp it (LT)"),
-        Subtask("Pull thread out (LT), move back to 2nd suture point (LT)", True),
-        Subtask("Grasp needle (RT) from (LT), Insert needle (RT), grasp it (LT)"),
-        Subtask("Pull thread out (LT), move back to 3rd suture point (LT)", True),
-        Subtask("Grasp needle (RT) from (LT) Insert needle (RT), grasp it (LT)"),
-        Subtask("Pull thread out (LT), move back to pod end point (LT)", True),
-    )
+    subtasks = RunningSuture.subtasks
 
     # ------------------------------------------------------------------ success
-    def passes(self, scene: Scene) -> list[int]:
-        """The suture points the needle passed through, in order (repeats of the same point merged)."""
-        det = next((p for p in scene.proxies if isinstance(p, NeedlePassDetector)), None)
-        if det is None:
-            raise LapsimError(f"scene {scene.name!r}: no needle-pass detector")
-        out: list[int] = []
-        for i in det.passed:
-            if not out or out[-1] != i:
-                out.append(int(i))
-        return out
-
     def criteria(self, scene: Scene) -> dict[str, bool]:
-        """Each stitch passed, in order, and no pass beyond the last stitch."""
-        passes = self.passes(scene)
-        n = len(scene.spec.tissue["entry"])
-        checks = {f"stitch {i + 1} passed in order": passes[:i + 1] == list(range(i + 1)) for i in range(n)}
-        checks["no extra pass"] = len(passes) <= n
+        """Per stitch: threaded in order (the thread's own path through the holes the needle made) and
+        entry and exit within ``HOLE_TOLERANCE`` of the marks; and no tear anywhere."""
+        proxy = suture_proxy(scene)
+        d = scene.data
+        path = thread_path(scene)
+        checks = {}
+        for i, st in enumerate(proxy.stitches):
+            holes = proxy.hole_points(d, i)
+            on = holes is not None and st.threaded and len(path) >= 2 * i + 3 and all(
+                float(np.linalg.norm(path[1 + 2 * i + k] - holes[k])) < THREAD_ON_HOLE for k in (0, 1))
+            checks[f"stitch {i + 1} threaded in order"] = bool(on)
+            errors = (st.entry_error, st.exit_error)
+            checks[f"stitch {i + 1} entry and exit within {1000 * HOLE_TOLERANCE:g} mm of the marks"] = (
+                None not in errors and max(errors) <= HOLE_TOLERANCE)
+        checks["no tear"] = not any(st.state == "torn" for st in proxy.stitches) and not any(
+            e.kind == "tear" for e in scene.events)
         return checks
+
+    def report(self, scene: Scene) -> dict:
+        """The suture's report (plain data): per stitch the entry/exit errors (mm), the peak thread
+        tension (N), the most the gap closed and the gap left (mm); the thread's stretch at the end."""
+        proxy = suture_proxy(scene)
+        rows = []
+        for r in proxy.report(scene.data):
+            rows.append({k: (None if r[k] is None else (round(float(r[k]), 4) if isinstance(r[k], float) else r[k]))
+                         for k in ("stitch", "state", "threaded", "entry_error_mm", "exit_error_mm", "peak_force_N",
+                                   "peak_tension_N", "peak_closure_mm", "gap_mm")})
+        path = thread_path(scene)
+        length = float(sum(np.linalg.norm(b - a) for a, b in zip(path, path[1:])))
+        return {"suture": {"stitches": rows, "thread_length_m": round(float(proxy.spec.thread.length), 4),
+                           "thread_path_m": round(length, 5)}}
 
     # ------------------------------------------------------------------ oracle
     def oracle(self, scene: Scene, operator: Operator) -> Iterator[Command]:
-        yield from _Performance(scene, operator, self.control_rate).run()
+        perf = _PadPerformance(scene, operator, self.control_rate)
+        yield from _GivingWay(perf).run(perf.run())
 
 
-class _Performance:
-    """One performance of the running suture: the script, the needle and how each tool holds it."""
+class _GivingWay:
+    """The hand gives way to the tissue, as a surgeon does who watches it deform: while the needle is in
+    the tissue, each control period the load the tissue puts on the needle
+    (:meth:`lapsim.sim.puncture.SutureProxy.hinge_load`, force F and torque T about its centre) moves
+    the tools that hold it by ``YIELD_FORCE`` F (m) and turns them by ``YIELD_TORQUE`` T (rad) about the
+    needle's centre, integrated, on top of their planned targets (mapped to the joints through the
+    tip's damped pseudo-inverse Jacobian). It gives way to the change of the load since the puncture, not
+    to the load itself: the tip went in pressing the entry tile down 0.7 mm at 0.7 N, and a hand that
+    let the tile spring back would lift the needle's arc by as much and bring it out 1-3 mm past its exit
+    mark. The tool that holds the needle also gives way, with the same ``YIELD_FORCE``, to the pad
+    pushing on it (a tool pressed into the tiles drags the hinge down with them, and giving way to the
+    hinge alone would press it further). So the hand's slow drift and the wander of its roll, which
+    a rigid grip would pass on to the tissue, do not pull the stitch toward a tear. Once the needle is
+    out, the offsets fade out over ``YIELD_FADE`` s."""
+
+    def __init__(self, perf: "_PadPerformance"):
+        self.perf = perf
+        self.scene = perf.scene
+        self.proxy = suture_proxy(perf.scene)
+        self.sc = perf.sc
+        m = self.scene.model
+        self._site = {arm: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, f"{arm}/tip") for arm in self.scene.arms}
+        self._grasp = {arm: grasp_proxy(self.scene, arm) for arm in self.scene.arms}
+        self._jp, self._jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+        names = [m.body(b).name for b in range(m.nbody)]
+        self._arm_of_body = np.array([next((i for i, a in enumerate(self.scene.arms) if n.startswith(a + "/")), -1)
+                                      for n in names])
+        self._is_tile = np.zeros(m.ngeom, bool)
+        self._is_tile[list(self.proxy.tile_geom.values())] = True
+        self._f6 = np.zeros(6)
+        self.offset = {arm: np.zeros(6) for arm in self.scene.arms}  # world (dp, dtheta about the tip)
+        self._base = None  # the tissue's load on the needle just after the puncture
+
+    def run(self, commands: Iterator[Command]) -> Iterator[Command]:
+        d, proxy = self.scene.data, self.proxy
+        fade = float(np.exp(-self.sc.dt / YIELD_FADE))
+        for cmd in commands:
+            if proxy.current is not None:
+                f, tau = (np.asarray(v) for v in proxy.hinge_load(d))
+                if self._base is None:  # the push the hand had on the needle as it went in: kept
+                    self._base = (f, tau)
+                f, tau = f - self._base[0], tau - self._base[1]
+                holders = [a for a, g in self._grasp.items() if g.held is not None]
+                c = d.xpos[proxy.needle]
+                pressed = self._pad_push(holders)
+                for arm in holders:
+                    tip = d.site_xpos[self._site[arm]]
+                    w = YIELD_TORQUE / len(holders) * tau
+                    v = YIELD_FORCE * (f / len(holders) + pressed[arm])
+                    v *= min(1.0, YIELD_STEP / max(float(np.linalg.norm(v)), 1e-12))
+                    v = v + np.cross(w, tip - c)
+                    self.offset[arm] = self.offset[arm] + np.concatenate([v, w])
+            else:
+                self._base = None
+                for arm in self.offset:
+                    self.offset[arm] *= fade
+            if any(np.any(o) for o in self.offset.values()):
+                targets = dict(cmd.targets)
+                for arm, o in self.offset.items():
+                    if arm in targets and float(np.abs(o).max()) > 1e-9:
+                        targets[arm] = targets[arm] + self._joint_offset(arm, o)
+                cmd = Command(targets=targets, label=cmd.label, automatic=cmd.automatic)
+            yield cmd
+
+    def _pad_push(self, arms: list[str]) -> dict[str, np.ndarray]:
+        """The force (N, world) the pad's tiles put on each of ``arms`` through their contacts."""
+        m, d = self.scene.model, self.scene.data
+        out = {arm: np.zeros(3) for arm in arms}
+        index = {self.scene.arms.index(a): a for a in arms}
+        for k in range(d.ncon):
+            con = d.contact[k]
+            g1, g2 = int(con.geom1), int(con.geom2)
+            if g1 < 0 or g2 < 0 or not (self._is_tile[g1] or self._is_tile[g2]):
+                continue
+            a1, a2 = self._arm_of_body[m.geom_bodyid[g1]], self._arm_of_body[m.geom_bodyid[g2]]
+            arm_i, sign = (a2, 1.0) if self._is_tile[g1] else (a1, -1.0)  # the force acts on geom2 along +normal
+            if arm_i not in index:
+                continue
+            mujoco.mj_contactForce(m, d, k, self._f6)
+            out[index[arm_i]] += sign * (con.frame.reshape(3, 3).T @ self._f6[:3])
+        return out
+
+    def _joint_offset(self, arm: str, o: np.ndarray) -> np.ndarray:
+        m, d, sc = self.scene.model, self.scene.data, self.sc
+        mujoco.mj_jacSite(m, d, self._jp, self._jr, self._site[arm])
+        cols = self.scene._dadr[arm][sc._map[arm]]
+        J = np.vstack([self._jp[:, cols], self._jr[:, cols]])
+        dq = J.T @ np.linalg.solve(J @ J.T + 1e-6 * np.eye(6), o)
+        out = np.zeros(len(sc.q[arm]))
+        out[sc._map[arm]] = dq
+        return out
+
+
+class _PadPerformance(_Performance):
+    """The geometric task's performance (grasps, handovers, carries) with the pad's insertion, tail-out
+    and pulls."""
 
     def __init__(self, scene: Scene, operator: Operator, control_rate: float):
-        t = scene.spec.tissue
-        self.scene = scene
-        self.rt, self.lt = t["right_arm"], t["left_arm"]
-        self.sc = Script(scene, operator, control_rate)
-        self.needle = _Needle(scene)
-        self._grips: dict[str, tuple[np.ndarray, np.ndarray]] = {}  # arm -> needle pose in its tip frame
+        super().__init__(scene, operator, control_rate)
+        self.needle = _PadNeedle(scene)
 
     def run(self) -> Iterator[Command]:
         scene, sc, needle = self.scene, self.sc, self.needle
@@ -213,162 +296,115 @@ class _Performance:
             label += 1
             sc.automatic = {self.lt: True}
             psi_out = needle.tail_exit_psi() + TAIL_CLEAR
-            yield from self._turn(sc, needle, self.lt, i, PSI_END, psi_out, NOMINAL["pull"], label)
+            yield from self._spin(sc, needle, self.lt, self._to_psi(needle, i, psi_out), NOMINAL["pull"], label)
+            yield from self._tail_out(sc, needle, i, label)
             c, R = needle.pose()
             a, _, _ = needle.axes(i)
+            along = np.asarray(t["pad"]["incision_dir"], float)
             yield from self._carry(sc, self.lt, (c + 0.022 * UP + 0.008 * a, R), NOMINAL["thread"], label,
                                    deviation=0.5)
             if i + 1 < n_points:
+                yield from self._pull(sc, scene, i, UP + 0.5 * along, label)
                 present = needle.insertion_pose(i + 1, PSI_HANDOVER, lift=HANDOVER_LIFT + 0.010)
                 yield from self._carry(sc, self.lt, present, NOMINAL["back"], label, detour=0.008 * UP)
             else:
                 end = np.asarray(t["end"], float)
                 _, R = needle.pose()
                 yield from self._carry(sc, self.lt, (end + 0.03 * UP, R), NOMINAL["back"], label, detour=0.008 * UP)
+                yield from self._pull(sc, scene, i, UP + 0.5 * along, label)
             sc.automatic = {}
         yield from sc.hold(0.2, 2 * n_points - 1)
 
-    def arc_lt(self, needle: _Needle) -> float:
-        return needle.arc - PHI_LT_FROM_TIP
-
-    # ------------------------------------------------------------------ pieces
-    def _tool_for(self, arm: str, needle_pose) -> tuple[np.ndarray, np.ndarray]:
-        """The tip pose of ``arm`` that puts the needle it holds at ``needle_pose`` (task frame)."""
-        R_rel, p_rel = self._grips[arm]  # needle in the tip frame
-        c, R = needle_pose
-        R_t = R @ R_rel.T
-        return c - R_t @ p_rel, R_t
-
-    def _measure_grip(self, scene: Scene, needle: _Needle, arm: str) -> None:
-        p_t, R_t = tip_frame(scene, arm)
-        c, R = needle.pose()
-        self._grips[arm] = (R_t.T @ R, R_t.T @ (c - p_t))
-
-    def _pre_grasp(self, needle: _Needle, pose, phi: float, side: float, flip: bool = False):
-        p, R = grip_pose(needle, pose, phi, side, flip)
-        return p - APPROACH * R[:, 2] + 0.002 * UP, geometry.mj_mat2quat(R)
-
-    def _carry(self, sc: Script, arm: str, needle_pose, nominal: float, label: int, others=None,
-               detour=None, **kw) -> Iterator[Command]:
-        p, R = self._tool_for(arm, needle_pose)
-        goals = {arm: (p, geometry.mj_mat2quat(R))}
-        goals.update(others or {})
-        det = None if detour is None else {arm: np.asarray(detour, float)}
-        yield from sc.move(goals, nominal, label, detour=det, **kw)
-
-    def _grasp(self, sc: Script, needle: _Needle, arm: str, phi: float, side: float, label: int,
-               others=None, reach: bool = True, flip: bool | None = None) -> Iterator[Command]:
-        scene = sc.scene
-        op = sc.op
-        proxy = grasp_proxy(scene, arm)
-        yield from sc.hesitate(label)
-        seed = None
-        if flip is None:
-            flip, q_pre = self._grasp_config(sc, needle, arm, needle.pose(), phi, side)
-            seed = {arm: q_pre}
-        for attempt in range(MAX_ATTEMPTS):
-            pose = needle.pose()  # where the needle really is
-            p, R = grip_pose(needle, pose, phi, side, flip)
-            quat = geometry.mj_mat2quat(R)
-            pre = p - APPROACH * R[:, 2] + 0.002 * UP
-            if scene.jaw(arm) < 0.8 * JAW_OPEN:
-                yield from sc.jaw({arm: JAW_OPEN}, NOMINAL["jaw"], label)
-            if reach or attempt:
-                goals = {arm: (pre, quat)}
-                if attempt == 0:
-                    goals.update(others or {})
-                yield from sc.move(goals, NOMINAL["reach"] * (0.5 if attempt else 1.0), label,
-                                   seed=seed if attempt == 0 else None)
-            miss = attempt < MAX_ATTEMPTS - 1 and op.misses_grasp()
-            end = p
-            if miss:  # closes short of the wire
-                short = float(np.linalg.norm(op.miss_offset(proxy.spec.capture_radius)))
-                end = p - min(short, APPROACH - 0.001) * R[:, 2]
-            yield from sc.move({arm: (end, quat)}, NOMINAL["approach"], label, deviation=0.15, n_via=1)
-            yield from sc.hold(0.06, label)
-            yield from sc.jaw({arm: JAW_CLOSED}, NOMINAL["jaw"], label)
-            yield from sc.hold(0.06, label)
-            if proxy.held is not None:
-                self._measure_grip(scene, needle, arm)
+    def _tail_out(self, sc: Script, needle: _Needle, i: int, label: int) -> Iterator[Command]:
+        """Turn the needle on (a little at a time) until its tail has left exit i (the stitch is done)."""
+        st = suture_proxy(self.scene).stitches[i]
+        for _ in range(3):
+            if st.state == "done":
                 return
-            yield from sc.jaw({arm: JAW_OPEN}, NOMINAL["jaw"], label)
-            yield from sc.move({arm: (pre, quat)}, 0.6 * NOMINAL["approach"], label, deviation=0.2, n_via=1)
-        raise OracleFailure(f"{scene.name}: {arm} could not grasp the needle in {MAX_ATTEMPTS} attempts")
+            yield from self._spin(sc, needle, self.lt, np.deg2rad(8.0), 0.4, label)
+        if st.state != "done":
+            raise OracleFailure(f"{self.scene.name}: the needle's tail did not leave stitch {i + 1} ({st.state})")
 
-    def _grasp_config(self, sc: Script, needle: _Needle, arm: str, pose, phi: float, side: float
-                      ) -> tuple[bool, np.ndarray]:
-        """The grip (plain or flipped half a turn about the jaw axis) and the joint solution of its
-        pre-grasp pose that leave the roll joint room for the turn this tool gives the needle next: the
-        RT's roll runs down as it drives the needle, the LT's up as it pulls it through and turns it
-        round. Among the solutions with room enough, the one nearest the present roll."""
-        scene = sc.scene
-        k = scene.joint_index(arm, "roll")
-        lo, hi = scene.joint_range(arm)[k]
-        need = ROLL_NEED[arm == self.rt]
-        roll_now = float(sc.q[arm][k])
-        # the RT lets go low over the pad at the end of an insertion: its moving jaw must open upward,
-        # toward the circle's centre, so only the LT may take the flipped grip
-        flips = (False,) if arm == self.rt else (False, True)
-        found = []
-        for flip in flips:
-            p, R = grip_pose(needle, pose, phi, side, flip)
-            target, quat = p - APPROACH * R[:, 2] + 0.002 * UP, geometry.mj_mat2quat(R)
-            for turn in (0.0, -np.pi, np.pi, -2 * np.pi, 2 * np.pi):
-                q0 = sc.q[arm].copy()
-                q0[k] = np.clip(roll_now + turn, lo, hi)
-                try:
-                    q = sc.solve(arm, target, quat, q0=q0[sc._map[arm]])
-                except OracleFailure:
-                    continue
-                room = (q[k] - lo) if arm == self.rt else (hi - q[k])
-                found.append((room, flip, q))
-        if not found:
-            raise OracleFailure(f"{scene.name}: {arm} cannot reach the needle")
-        enough = [f for f in found if f[0] >= need]
-        if enough:
-            _, flip, q = min(enough, key=lambda f: abs(float(f[2][k]) - roll_now))
-        else:
-            _, flip, q = max(found, key=lambda f: f[0])
-        return flip, q
+    def _measure_grip_commanded(self, sc: Script, needle: _Needle, arm: str) -> None:
+        p_c, q_c = sc.commanded_pose(arm)
+        R_c = geometry.mj_quat2mat(q_c)
+        c, R = needle.pose()
+        self._grips[arm] = (R_c.T @ R, R_c.T @ (c - p_c))
 
-    def _release(self, sc: Script, arm: str, label: int) -> Iterator[Command]:
-        scene = sc.scene
-        yield from sc.jaw({arm: JAW_OPEN}, NOMINAL["jaw"], label)
-        proxy = grasp_proxy(scene, arm)
-        for _ in range(int(round(0.5 / sc.dt))):
-            if proxy.held is None:
-                break
-            yield from sc.hold(sc.dt, label)
-        else:
-            raise OracleFailure(f"{scene.name}: {arm} did not let the needle go (jaw at {scene.jaw(arm):.2f} rad)")
-        self._grips.pop(arm, None)
-        p, q = sc.commanded_pose(arm)
-        z = geometry.mj_quat2mat(q)[:, 2]
-        yield from sc.move({arm: (p - APPROACH * z + 0.006 * UP, q)}, NOMINAL["retreat"], label, deviation=0.3,
-                           n_via=1)
+    def _to_psi(self, needle: _Needle, i: int, psi: float) -> float:
+        """How far (rad, in [-pi, pi)) the needle, where it really is, must turn about its axis to bring its
+        tip to angle ``psi`` of the insertion circle of point i."""
+        a, _, _ = needle.axes(i)
+        ex = needle.pose()[1][:, 0]
+        now = float(np.arctan2(ex @ UP, ex @ a)) + needle.arc
+        return float((psi - now + np.pi) % (2 * np.pi) - np.pi)
 
-    def _turn_path(self, needle: _Needle, arm: str, i: int, psi_a: float, psi_b: float) -> Callable:
+    def _spin(self, sc: Script, needle: _Needle, arm: str, delta: float, duration: float, label: int,
+              stop: Callable[[], bool] | None = None) -> Iterator[Command]:
+        """Turn the needle held by ``arm`` by ``delta`` rad about its own axis, through its centre where it
+        really is: the hinge in the tissue allows exactly this motion. The tool's path keeps the relation
+        between its commanded pose and the needle's real pose at the start (the servo's offset under the
+        load included), so it starts where the tool is commanded now."""
+        p_c, q_c = sc.commanded_pose(arm)
+        R_c = geometry.mj_quat2mat(q_c)
+        c, R = needle.pose()
+        R_rel, p_rel = R_c.T @ R, R_c.T @ (c - p_c)
+
         def path(s: float):
-            p, R = self._tool_for(arm, needle.insertion_pose(i, psi_a + s * (psi_b - psi_a)))
-            return p, geometry.mj_mat2quat(R)
-        return path
-
-    def _turn(self, sc: Script, needle: _Needle, arm: str, i: int, psi_a: float, psi_b: float, nominal: float,
-              label: int) -> Iterator[Command]:
-        """Turn the needle held by ``arm`` about the insertion circle of point i from tip angle psi_a to
-        psi_b (the needle is first put on that circle exactly, from where it really is)."""
-        yield from sc.follow({arm: self._turn_path(needle, arm, i, psi_a, psi_b)}, sc.op.duration(nominal), label,
-                             max_turn=np.deg2rad(5.0))
+            R_t = R @ geometry.mj_quat2mat(geometry.z_rotation_quat(s * delta)) @ R_rel.T
+            return c - R_t @ p_rel, geometry.mj_mat2quat(R_t)
+        for cmd in sc.follow({arm: path}, sc.op.duration(duration), label, max_turn=np.deg2rad(5.0)):
+            yield cmd
+            if stop is not None and stop():
+                return
 
     def _insert(self, sc: Script, scene: Scene, needle: _Needle, i: int, psi0: float, label: int) -> Iterator[Command]:
-        det = next(p for p in scene.proxies if isinstance(p, NeedlePassDetector))
+        """The RT turns the needle along its arc into entry i and out of exit i: along the planned circle
+        until the tip punctures the entry tile, then about the needle's own axis where the tissue holds
+        it. An insertion that did not puncture (the tip slid off the tile) or did not come out is backed
+        out along the arc and redone."""
+        proxy = suture_proxy(scene)
+        st = proxy.stitches[i]
+        span = PSI_END - psi0
         for attempt in range(2):
-            n_before = len(det.passed)
-            yield from self._turn(sc, needle, self.rt, i, psi0, PSI_END, NOMINAL["insert"], label)
+            # aim from where the needle really is now: the hand's drift since the grasp moved the tool off
+            # its command, so the grip is taken between the commanded tool pose and the real needle
+            self._measure_grip_commanded(sc, needle, self.rt)
+            for cmd in self._turn(sc, needle, self.rt, i, psi0, PSI_END, NOMINAL["insert"], label):
+                yield cmd
+                if st.state != "open":
+                    break
+            if st.state == "inserted":
+                rest = self._to_psi(needle, i, PSI_END)
+                if rest > 0.0:
+                    yield from self._spin(sc, needle, self.rt, rest, max(0.3, NOMINAL["insert"] * rest / span), label)
             yield from sc.hold(0.05, label)
-            if len(det.passed) > n_before and det.passed[-1] == i:
+            if st.state == "torn":
+                raise OracleFailure(f"{scene.name}: the tissue tore at stitch {i + 1} ({'; '.join(st.events)})")
+            if st.state == "inserted" and st.exit is not None:
                 return
-            # the detector did not see it: back the needle out and drive it again
-            yield from self._turn(sc, needle, self.rt, i, PSI_END, psi0, 0.6 * NOMINAL["insert"], label)
+            # no puncture, or no exit: back the needle out along its arc and drive it again
+            if st.state == "inserted":
+                back = self._to_psi(needle, i, psi0)
+                yield from self._spin(sc, needle, self.rt, back, 0.6 * NOMINAL["insert"], label,
+                                      stop=lambda: st.state == "open")
+            else:
+                yield from self._turn(sc, needle, self.rt, i, PSI_END, psi0, 0.6 * NOMINAL["insert"], label)
             self._measure_grip(scene, needle, self.rt)
-        raise OracleFailure(f"{scene.name}: the needle did not pass through suture point {i}")
+        raise OracleFailure(f"{scene.name}: the needle did not pass through stitch {i + 1} (state {st.state})")
+
+    def _pull(self, sc: Script, scene: Scene, i: int, direction: np.ndarray, label: int) -> Iterator[Command]:
+        """The LT draws the thread along ``direction`` until stitch i's gap is ``CLOSED_GAP`` or the tension
+        ``PULL_TENSION`` (read from the suture proxy each control period), at most ``PULL_REACH``."""
+        proxy = suture_proxy(scene)
+        d = scene.data
+        p0, quat = sc.commanded_pose(self.lt)
+        u = np.asarray(direction, float) / np.linalg.norm(direction)
+
+        def path(s: float):
+            return p0 + s * PULL_REACH * u, quat
+        for cmd in sc.follow({self.lt: path}, sc.op.duration(PULL_REACH / PULL_SPEED), label, max_step=0.004):
+            yield cmd
+            if proxy.gap(d, i) <= CLOSED_GAP or proxy.tension(d) >= PULL_TENSION:
+                break
+        yield from sc.hold(0.3, label)

@@ -1,0 +1,374 @@
+"""The suturing task of the da Vinci paper (Padoy & Hager, Table II): a running suture with three
+needle insertions, performed with both PSMs.
+
+The right tool (RT) is ``psm1`` (it sits on the right of the endoscope's view) and the left tool (LT)
+``psm2``, as the scene's ``tissue["right_arm"]`` / ``tissue["left_arm"]`` say. Six subtasks, the
+automatable ones (the LT's transport motions) starred in the paper::
+
+    1  Grasp needle (RT) from pod, move to 1st suture point (RT), Insert needle (RT), grasp it (LT)
+    2* Pull thread out (LT), move back to 2nd suture point (LT)
+    3  Grasp needle (RT) from (LT), Insert needle (RT), grasp it (LT)
+    4* Pull thread out (LT), move back to 3rd suture point (LT)
+    5  Grasp needle (RT) from (LT) Insert needle (RT), grasp it (LT)
+    6* Pull thread out (LT), move back to pod end point (LT)
+
+Success (from the physics state): the needle-pass detector saw the needle's tip go in at entry i and
+come out at exit i for i = 0, 1, 2, in that order.
+
+How the needle is driven. Both tools hold the needle in the standard needle-driver grip: the wire
+across the jaws (along the hinge axis), the needle's plane square to the jaws, the RT near the tail,
+the LT near the tip. The needle is inserted by turning it about the axis of its circle, which lies
+along the incision, 9.8 mm above the pad, so that its tip goes down 5 mm before the entry site's
+line and comes up 5 mm before the exit site's (the detector allows 4 mm, here 2 mm are used): the
+RT turns it (a twist about its own jaw axis), the LT takes its tip, the RT lets go, and the LT turns
+it on until the tail is out, pulls the thread and brings the needle, turned round, to the next
+point, where the RT takes it back at its tail. The oracle is closed-loop: each grasp aims at where
+the needle really is, is checked on the grasp proxy and retried after a miss; the pose in which a
+tool really holds the needle is measured after each grasp and every later needle pose is converted
+to a tool pose through it; an insertion that the detector did not see is backed out and redone.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Iterator
+
+import numpy as np
+
+from lapsim import geometry
+from lapsim.errors import LapsimError
+from lapsim.operators.subjects import Operator
+from lapsim.sim.scene import Scene
+from lapsim.sim.task_proxies import NeedlePassDetector
+from lapsim.tasks.base import Command, Subtask, Task
+from lapsim.tasks.motion import OracleFailure, Script
+from lapsim.tasks.pin_transfer import grasp_proxy, tip_frame
+
+UP = np.array([0.0, 0.0, 1.0])
+
+JAW_OPEN, JAW_CLOSED = 0.6, 0.05
+HALF_CHORD = 0.005  # half the distance between the tip's way in and way out (m)
+PHI_RT = np.deg2rad(6.0)  # where the RT holds the needle: this far along the arc from the tail
+PHI_LT_FROM_TIP = np.deg2rad(6.0)  # where the LT holds it: this far back from the tip
+PSI_START = np.deg2rad(-150.0)  # tip angle (about the circle's axis, from the across direction) at the start
+PSI_END = np.deg2rad(-16.0)  # ... when the RT has driven it (its tail end just above the pad)
+TAIL_CLEAR = np.deg2rad(14.0)  # the LT turns the needle on until its tail is this far past the exit line
+PSI_HANDOVER = PSI_START  # tip angle in which the LT presents the needle to the RT
+HANDOVER_LIFT = 0.012  # ... this much higher than the insertion start
+APPROACH = 0.010  # grasps come along the jaw axis from this far back
+MAX_ATTEMPTS = 4
+#: room (rad) the roll joint needs for what a tool does after its grasp: {is the RT: room}
+ROLL_NEED = {True: 3.0, False: 4.5}
+
+NOMINAL = {"reach": 1.8, "approach": 0.85, "jaw": 0.35, "lift": 0.8, "to_point": 2.6, "descend": 0.9,
+           "insert": 3.0, "retreat": 0.9, "pull": 2.2, "thread": 1.3, "back": 2.6, "present": 1.3}
+
+
+class _Needle:
+    """The needle's geometry and the poses of the insertion."""
+
+    def __init__(self, scene: Scene):
+        t = scene.spec.tissue
+        nd = t["needle"]
+        self.scene = scene
+        self.body = nd["body"]
+        self.r = float(nd["radius"])
+        self.arc = float(nd["arc"])
+        self.entry = [np.asarray(p, float) for p in t["entry"]]
+        self.exit = [np.asarray(p, float) for p in t["exit"]]
+        self.surface = float(t["surface_z"])
+        self.h = float(np.sqrt(self.r ** 2 - HALF_CHORD ** 2))
+
+    def pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """Its circle's centre and orientation (task frame), from the physics state."""
+        return self.scene.body_pose(self.body, matrix=True)
+
+    def point(self, pose, phi: float) -> np.ndarray:
+        c, R = pose
+        return c + R @ np.array([self.r * np.cos(phi), self.r * np.sin(phi), 0.0])
+
+    def axes(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """For suture point i: the across direction a (entry -> exit), the turning axis w = a x up and
+        the centre of the circle of the insertion."""
+        a = self.exit[i] - self.entry[i]
+        a[2] = 0.0
+        a /= np.linalg.norm(a)
+        w = np.cross(a, UP)
+        mid = 0.5 * (self.entry[i] + self.exit[i])
+        mid[2] = self.surface
+        return a, w, mid + self.h * UP
+
+    def insertion_pose(self, i: int, psi: float, lift: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """The needle pose whose tip is at angle ``psi`` on the insertion circle of point i."""
+        a, w, c = self.axes(i)
+        beta = psi - self.arc
+        ex = np.cos(beta) * a + np.sin(beta) * UP
+        ey = np.cross(w, ex)
+        return c + lift * UP, np.stack([ex, ey, w], axis=1)
+
+    def tail_exit_psi(self) -> float:
+        """Tip angle at which the tail comes up through the exit line."""
+        return -np.arcsin(self.h / self.r) + self.arc
+
+
+def grip_pose(needle: _Needle, pose, phi: float, side: float, flip: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Tip pose holding the needle (at ``pose``) at arc angle ``phi`` in the needle-driver grip: the jaw
+    axis along ``side`` times the needle's normal, the wire along the hinge axis, the moving jaw on
+    the inner side of the circle (``flip``: on the outer side, the tool turned half a turn about its
+    jaw axis)."""
+    c, R = pose
+    radial = R @ np.array([np.cos(phi), np.sin(phi), 0.0])
+    z = side * R[:, 2]
+    y = radial if flip else -radial
+    x = np.cross(y, z)
+    return needle.point(pose, phi), np.stack([x, y, z], axis=1)
+
+
+class RunningSuture(Task):
+    name = "running_suture"
+    scene_name = "davinci_running_suture"
+    robot = "davinci"
+    rate = 40.0
+    control_rate = 100.0
+    max_duration = 150.0
+    subtasks = (
+        Subtask("Grasp needle (RT) from pod, move to 1st suture point (RT), Insert needle (RT), grasp it (LT)"),
+        Subtask("Pull thread out (LT), move back to 2nd suture point (LT)", True),
+        Subtask("Grasp needle (RT) from (LT), Insert needle (RT), grasp it (LT)"),
+        Subtask("Pull thread out (LT), move back to 3rd suture point (LT)", True),
+        Subtask("Grasp needle (RT) from (LT) Insert needle (RT), grasp it (LT)"),
+        Subtask("Pull thread out (LT), move back to pod end point (LT)", True),
+    )
+
+    # ------------------------------------------------------------------ success
+    def passes(self, scene: Scene) -> list[int]:
+        """The suture points the needle passed through, in order (repeats of the same point merged)."""
+        det = next((p for p in scene.proxies if isinstance(p, NeedlePassDetector)), None)
+        if det is None:
+            raise LapsimError(f"scene {scene.name!r}: no needle-pass detector")
+        out: list[int] = []
+        for i in det.passed:
+            if not out or out[-1] != i:
+                out.append(int(i))
+        return out
+
+    def criteria(self, scene: Scene) -> dict[str, bool]:
+        """Each stitch passed, in order, and no pass beyond the last stitch."""
+        passes = self.passes(scene)
+        n = len(scene.spec.tissue["entry"])
+        checks = {f"stitch {i + 1} passed in order": passes[:i + 1] == list(range(i + 1)) for i in range(n)}
+        checks["no extra pass"] = len(passes) <= n
+        return checks
+
+    # ------------------------------------------------------------------ oracle
+    def oracle(self, scene: Scene, operator: Operator) -> Iterator[Command]:
+        yield from _Performance(scene, operator, self.control_rate).run()
+
+
+class _Performance:
+    """One performance of the running suture: the script, the needle and how each tool holds it."""
+
+    def __init__(self, scene: Scene, operator: Operator, control_rate: float):
+        t = scene.spec.tissue
+        self.scene = scene
+        self.rt, self.lt = t["right_arm"], t["left_arm"]
+        self.sc = Script(scene, operator, control_rate)
+        self.needle = _Needle(scene)
+        self._grips: dict[str, tuple[np.ndarray, np.ndarray]] = {}  # arm -> needle pose in its tip frame
+
+    def run(self) -> Iterator[Command]:
+        scene, sc, needle = self.scene, self.sc, self.needle
+        operator = sc.op
+        t = scene.spec.tissue
+        n_points = len(needle.entry)
+        # 1: the RT takes the needle from the pad (the LT gets out of the way meanwhile)
+        _, _, c0 = needle.axes(0)
+        a0, w0, _ = needle.axes(0)
+        wait_lt = c0 - 0.022 * w0 + 0.012 * a0 + 0.018 * UP
+        yield from self._grasp(sc, needle, self.rt, PHI_RT, -1.0, 0, others={self.lt: (wait_lt, None)})
+        pose = needle.pose()
+        lifted = (pose[0] + 0.015 * UP, pose[1])
+        yield from self._carry(sc, self.rt, lifted, NOMINAL["lift"], 0, deviation=0.3, n_via=1)
+        for i in range(n_points):
+            label = 2 * i
+            psi0 = PSI_START + float(np.clip(operator.approach_angles()[0], -0.12, 0.12))
+            # to the suture point (first one: carried from the pad; later: taken from the LT)
+            if i > 0:
+                yield from self._grasp(sc, needle, self.rt, PHI_RT, -1.0, label)
+                yield from self._release(sc, self.lt, label)
+            above = needle.insertion_pose(i, psi0, lift=0.010)
+            yield from self._carry(sc, self.rt, above, NOMINAL["to_point"] if i == 0 else NOMINAL["present"], label,
+                                   detour=0.01 * UP if i == 0 else None)
+            yield from sc.hesitate(label)
+            start = needle.insertion_pose(i, psi0)
+            end_pose = needle.insertion_pose(i, PSI_END)
+            lt_flip, lt_q = self._grasp_config(sc, needle, self.lt, end_pose, self.arc_lt(needle), +1.0)
+            lt_pre = self._pre_grasp(needle, end_pose, self.arc_lt(needle), +1.0, lt_flip)
+            yield from self._carry(sc, self.rt, start, NOMINAL["descend"], label, deviation=0.2, n_via=1,
+                                   others={self.lt: lt_pre}, seed={self.lt: lt_q})
+            yield from self._insert(sc, scene, needle, i, psi0, label)
+            # the LT takes the needle's tip, the RT lets go
+            yield from self._grasp(sc, needle, self.lt, self.arc_lt(needle), +1.0, label, reach=False, flip=lt_flip)
+            yield from self._release(sc, self.rt, label)
+            # the automatic part: pull through, pull the thread, bring the needle to the next point
+            label += 1
+            sc.automatic = {self.lt: True}
+            psi_out = needle.tail_exit_psi() + TAIL_CLEAR
+            yield from self._turn(sc, needle, self.lt, i, PSI_END, psi_out, NOMINAL["pull"], label)
+            c, R = needle.pose()
+            a, _, _ = needle.axes(i)
+            yield from self._carry(sc, self.lt, (c + 0.022 * UP + 0.008 * a, R), NOMINAL["thread"], label,
+                                   deviation=0.5)
+            if i + 1 < n_points:
+                present = needle.insertion_pose(i + 1, PSI_HANDOVER, lift=HANDOVER_LIFT + 0.010)
+                yield from self._carry(sc, self.lt, present, NOMINAL["back"], label, detour=0.008 * UP)
+            else:
+                end = np.asarray(t["end"], float)
+                _, R = needle.pose()
+                yield from self._carry(sc, self.lt, (end + 0.03 * UP, R), NOMINAL["back"], label, detour=0.008 * UP)
+            sc.automatic = {}
+        yield from sc.hold(0.2, 2 * n_points - 1)
+
+    def arc_lt(self, needle: _Needle) -> float:
+        return needle.arc - PHI_LT_FROM_TIP
+
+    # ------------------------------------------------------------------ pieces
+    def _tool_for(self, arm: str, needle_pose) -> tuple[np.ndarray, np.ndarray]:
+        """The tip pose of ``arm`` that puts the needle it holds at ``needle_pose`` (task frame)."""
+        R_rel, p_rel = self._grips[arm]  # needle in the tip frame
+        c, R = needle_pose
+        R_t = R @ R_rel.T
+        return c - R_t @ p_rel, R_t
+
+    def _measure_grip(self, scene: Scene, needle: _Needle, arm: str) -> None:
+        p_t, R_t = tip_frame(scene, arm)
+        c, R = needle.pose()
+        self._grips[arm] = (R_t.T @ R, R_t.T @ (c - p_t))
+
+    def _pre_grasp(self, needle: _Needle, pose, phi: float, side: float, flip: bool = False):
+        p, R = grip_pose(needle, pose, phi, side, flip)
+        return p - APPROACH * R[:, 2] + 0.002 * UP, geometry.mj_mat2quat(R)
+
+    def _carry(self, sc: Script, arm: str, needle_pose, nominal: float, label: int, others=None,
+               detour=None, **kw) -> Iterator[Command]:
+        p, R = self._tool_for(arm, needle_pose)
+        goals = {arm: (p, geometry.mj_mat2quat(R))}
+        goals.update(others or {})
+        det = None if detour is None else {arm: np.asarray(detour, float)}
+        yield from sc.move(goals, nominal, label, detour=det, **kw)
+
+    def _grasp(self, sc: Script, needle: _Needle, arm: str, phi: float, side: float, label: int,
+               others=None, reach: bool = True, flip: bool | None = None) -> Iterator[Command]:
+        scene = sc.scene
+        op = sc.op
+        proxy = grasp_proxy(scene, arm)
+        yield from sc.hesitate(label)
+        seed = None
+        if flip is None:
+            flip, q_pre = self._grasp_config(sc, needle, arm, needle.pose(), phi, side)
+            seed = {arm: q_pre}
+        for attempt in range(MAX_ATTEMPTS):
+            pose = needle.pose()  # where the needle really is
+            p, R = grip_pose(needle, pose, phi, side, flip)
+            quat = geometry.mj_mat2quat(R)
+            pre = p - APPROACH * R[:, 2] + 0.002 * UP
+            if scene.jaw(arm) < 0.8 * JAW_OPEN:
+                yield from sc.jaw({arm: JAW_OPEN}, NOMINAL["jaw"], label)
+            if reach or attempt:
+                goals = {arm: (pre, quat)}
+                if attempt == 0:
+                    goals.update(others or {})
+                yield from sc.move(goals, NOMINAL["reach"] * (0.5 if attempt else 1.0), label,
+                                   seed=seed if attempt == 0 else None)
+            miss = attempt < MAX_ATTEMPTS - 1 and op.misses_grasp()
+            end = p
+            if miss:  # closes short of the wire
+                short = float(np.linalg.norm(op.miss_offset(proxy.spec.capture_radius)))
+                end = p - min(short, APPROACH - 0.001) * R[:, 2]
+            yield from sc.move({arm: (end, quat)}, NOMINAL["approach"], label, deviation=0.15, n_via=1)
+            yield from sc.hold(0.06, label)
+            yield from sc.jaw({arm: JAW_CLOSED}, NOMINAL["jaw"], label)
+            yield from sc.hold(0.06, label)
+            if proxy.held is not None:
+                self._measure_grip(scene, needle, arm)
+                return
+            yield from sc.jaw({arm: JAW_OPEN}, NOMINAL["jaw"], label)
+            yield from sc.move({arm: (pre, quat)}, 0.6 * NOMINAL["approach"], label, deviation=0.2, n_via=1)
+        raise OracleFailure(f"{scene.name}: {arm} could not grasp the needle in {MAX_ATTEMPTS} attempts")
+
+    def _grasp_config(self, sc: Script, needle: _Needle, arm: str, pose, phi: float, side: float
+                      ) -> tuple[bool, np.ndarray]:
+        """The grip (plain or flipped half a turn about the jaw axis) and the joint solution of its
+        pre-grasp pose that leave the roll joint room for the turn this tool gives the needle next: the
+        RT's roll runs down as it drives the needle, the LT's up as it pulls it through and turns it
+        round. Among the solutions with room enough, the one nearest the present roll."""
+        scene = sc.scene
+        k = scene.joint_index(arm, "roll")
+        lo, hi = scene.joint_range(arm)[k]
+        need = ROLL_NEED[arm == self.rt]
+        roll_now = float(sc.q[arm][k])
+        # the RT lets go low over the pad at the end of an insertion: its moving jaw must open upward,
+        # toward the circle's centre, so only the LT may take the flipped grip
+        flips = (False,) if arm == self.rt else (False, True)
+        found = []
+        for flip in flips:
+            p, R = grip_pose(needle, pose, phi, side, flip)
+            target, quat = p - APPROACH * R[:, 2] + 0.002 * UP, geometry.mj_mat2quat(R)
+            for turn in (0.0, -np.pi, np.pi, -2 * np.pi, 2 * np.pi):
+                q0 = sc.q[arm].copy()
+                q0[k] = np.clip(roll_now + turn, lo, hi)
+                try:
+                    q = sc.solve(arm, target, quat, q0=q0[sc._map[arm]])
+                except OracleFailure:
+                    continue
+                room = (q[k] - lo) if arm == self.rt else (hi - q[k])
+                found.append((room, flip, q))
+        if not found:
+            raise OracleFailure(f"{scene.name}: {arm} cannot reach the needle")
+        enough = [f for f in found if f[0] >= need]
+        if enough:
+            _, flip, q = min(enough, key=lambda f: abs(float(f[2][k]) - roll_now))
+        else:
+            _, flip, q = max(found, key=lambda f: f[0])
+        return flip, q
+
+    def _release(self, sc: Script, arm: str, label: int) -> Iterator[Command]:
+        scene = sc.scene
+        yield from sc.jaw({arm: JAW_OPEN}, NOMINAL["jaw"], label)
+        proxy = grasp_proxy(scene, arm)
+        for _ in range(int(round(0.5 / sc.dt))):
+            if proxy.held is None:
+                break
+            yield from sc.hold(sc.dt, label)
+        else:
+            raise OracleFailure(f"{scene.name}: {arm} did not let the needle go (jaw at {scene.jaw(arm):.2f} rad)")
+        self._grips.pop(arm, None)
+        p, q = sc.commanded_pose(arm)
+        z = geometry.mj_quat2mat(q)[:, 2]
+        yield from sc.move({arm: (p - APPROACH * z + 0.006 * UP, q)}, NOMINAL["retreat"], label, deviation=0.3,
+                           n_via=1)
+
+    def _turn_path(self, needle: _Needle, arm: str, i: int, psi_a: float, psi_b: float) -> Callable:
+        def path(s: float):
+            p, R = self._tool_for(arm, needle.insertion_pose(i, psi_a + s * (psi_b - psi_a)))
+            return p, geometry.mj_mat2quat(R)
+        return path
+
+    def _turn(self, sc: Script, needle: _Needle, arm: str, i: int, psi_a: float, psi_b: float, nominal: float,
+              label: int) -> Iterator[Command]:
+        """Turn the needle held by ``arm`` about the insertion circle of point i from tip angle psi_a to
+        psi_b (the needle is first put on that circle exactly, from where it really is)."""
+        yield from sc.follow({arm: self._turn_path(needle, arm, i, psi_a, psi_b)}, sc.op.duration(nominal), label,
+                             max_turn=np.deg2rad(5.0))
+
+    def _insert(self, sc: Script, scene: Scene, needle: _Needle, i: int, psi0: float, label: int) -> Iterator[Command]:
+        det = next(p for p in scene.proxies if isinstance(p, NeedlePassDetector))
+        for attempt in range(2):
+            n_before = len(det.passed)
+            yield from self._turn(sc, needle, self.rt, i, psi0, PSI_END, NOMINAL["insert"], label)
+            yield from sc.hold(0.05, label)
+            if len(det.passed) > n_before and det.passed[-1] == i:
+                return
+            # the detector did not see it: back the needle out and drive it again
+            yield from self._turn(sc, needle, self.rt, i, PSI_END, psi0, 0.6 * NOMINAL["insert"], label)
+            self._measure_grip(scene, needle, self.rt)
+        raise OracleFailure(f"{scene.name}: the needle did not pass through suture point {i}")
