@@ -39,6 +39,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-recognizer", action="store_true", help="leave out the recognizer's likelihood")
     p.add_argument("--rrd", metavar="FILE.rrd", help="write a Rerun recording: each run beside the expert model "
                    "and its deviation over time")
+    p.add_argument("--skill", metavar="FILE", help="known skill levels of the trainee runs (one a line: run name, "
+                   "N/I/E, optional rating such as the GRS; a JIGSAWS meta_file as shipped): prints how the score and "
+                   "the completion time alone rank them (Spearman, AUC)")
 
 
 def _load(path: str, what: str):
@@ -86,13 +89,24 @@ def run(args: argparse.Namespace) -> int:
         check_output(Path(args.rrd))
         if args.no_model:
             raise LapsimError(f"--rrd {args.rrd}: the recording shows the expert model; drop --no-model")
+    labels = None
+    if args.skill:
+        from lapsim.learn.assessment_skill import read_skill_file
+        labels = read_skill_file(args.skill)
     reference, model_file = _reference(args)
     trainee = _load(args.trainee, "trainee")
+    if labels is not None:
+        from lapsim.learn.assessment_skill import check_runs
+        check_runs(labels, [d.name for d in trainee], args.skill)
     kw = dict(folds=4, n_components=6, dtw_samples=100) if args.fast else dict(n_components=args.components)
     report = assess(reference, trainee, model=not args.no_model, reference_model=model_file,
                     model_folds=args.model_folds, recognizer=False if args.no_recognizer else None,
                     recognizer_models=args.recognizer or None, **kw)
     print(format_table(report))
+    if labels is not None:
+        from lapsim.learn.assessment_skill import format_agreement, skill_agreement
+        report["skill"] = skill_agreement(report, labels, args.skill)
+        print(format_agreement(report["skill"]))
     if fig_dir is not None:
         from lapsim.learn.assessment_figures import run_figure
         signs = {k: s for k, (_, s, _) in RUN_METRICS.items()}

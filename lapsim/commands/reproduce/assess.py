@@ -33,6 +33,7 @@ from typing import Sequence
 import numpy as np
 
 from lapsim.errors import LapsimError
+from lapsim.learn.assessment_skill import auc, spearman  # the same as lapsim assess --skill uses
 
 __all__ = ["add_assess_arguments", "run_assess", "spearman", "auc", "default_levels", "TARGET_RHO", "TARGET_AUC"]
 
@@ -69,23 +70,6 @@ def add_assess_arguments(p: argparse.ArgumentParser) -> None:
 
 
 # ------------------------------------------------------------------------------------------ statistics
-def spearman(x: Sequence[float], y: Sequence[float]) -> float:
-    """Spearman's rho (average ranks for ties); NaN when either is constant."""
-    from scipy.stats import spearmanr
-    x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
-    if x.size < 3 or np.ptp(x) == 0 or np.ptp(y) == 0:
-        return math.nan
-    return float(spearmanr(x, y).statistic)
-
-
-def auc(worse: Sequence[float], better: Sequence[float]) -> float:
-    """P(a value of ``worse`` exceeds one of ``better``), ties one half (the Mann-Whitney AUC)."""
-    a, b = np.asarray(worse, dtype=float)[:, None], np.asarray(better, dtype=float)[None, :]
-    if a.size == 0 or b.size == 0:
-        return math.nan
-    return float(np.mean((a > b) + 0.5 * (a == b)))
-
-
 def level_figures(values: dict[str, list[float]], levels: Sequence[str]) -> dict:
     """Per level mean +- sd, and Spearman (value, level rank) and AUC (least vs most skilled)."""
     from lapsim.commands.reproduce._common import _mean_sd
