@@ -268,7 +268,7 @@ def test_a_failed_write_leaves_no_output_and_no_temporary(tmp_path, monkeypatch)
     short = load_set(SOURCE).demos[0]
 
     def fake_play(job):  # a short episode (1 s of the demonstration) keeps this test quick
-        task, t, qpos, label, js, name, index, success = job
+        task, t, qpos, label, js, name, index, success, _video = job
         keep = t - t[0] <= 1.0
         return episodes.play_demonstration(task, t[keep], qpos[keep], label[keep], jitter_seed=js, name=name,
                                            index=index, source_success=success)

@@ -63,10 +63,13 @@ def _check_out(out: Path) -> None:
 
 
 def export_set(set_dir: str | os.PathLike, fmt: str, out: str | os.PathLike, *, max_episodes: int | None = None,
-               workers: int = 1, progress: bool = False) -> ExportSummary:
+               workers: int = 1, progress: bool = False, video: tuple[int, int] | None = None,
+               engine: Any = None) -> ExportSummary:
     """Export the demonstration set ``set_dir`` as ``fmt`` ('lerobot' or 'robomimic') into the new folder
     ``out``; ``max_episodes``: only the first that many demonstrations; ``workers``: processes that play
-    them (the files are the same whatever their number)."""
+    them (the files are the same whatever their number); ``video``: (width, height) of the endoscope videos
+    of a LeRobot export (None: no videos); ``engine``: an open :class:`lapsim.cluster.RayEngine` (or anything
+    with its ``imap(fn, jobs)``, results in job order) that plays them instead of local processes."""
     from lapsim.demos import load_set
     from lapsim.export.episodes import env_layout
 
@@ -74,6 +77,16 @@ def export_set(set_dir: str | os.PathLike, fmt: str, out: str | os.PathLike, *, 
     if fmt not in FORMATS:
         raise LapsimError(f"--format {fmt!r}: use one of {', '.join(FORMATS)}")
     requirement(fmt)
+    if video is not None:
+        if fmt != "lerobot":
+            raise LapsimError(f"--video: only the lerobot format holds videos, not {fmt!r}")
+        from lapsim.export.video import check_size
+        from lapsim.export.video import requirement as video_requirement
+
+        video_requirement()
+        if not isinstance(video, (tuple, list)) or len(video) != 2:
+            raise LapsimError(f"--video-size {video!r}: give (width, height) in pixels")
+        video = check_size(*video)
     if max_episodes is not None and (isinstance(max_episodes, bool) or not isinstance(max_episodes, int)
                                      or max_episodes < 1):
         raise LapsimError(f"--max-episodes {max_episodes!r}: must be a positive integer")
@@ -101,8 +114,9 @@ def export_set(set_dir: str | os.PathLike, fmt: str, out: str | os.PathLike, *, 
         if js is not None and (isinstance(js, bool) or not isinstance(js, int) or js < 0):
             raise LapsimError(f"{Path(set_dir) / (d.name + '.npz')}: field 'meta.jitter_seed' must be null or a "
                               f"non-negative integer, got {js!r}")
-        jobs.append((demoset.task, d.t, d.qpos, d.label, js, d.name, i, bool(d.success)))
-    episodes = _play_all(jobs, bounded_workers(workers, len(jobs), "export"), progress, demoset.task)
+        jobs.append((demoset.task, d.t, d.qpos, d.label, js, d.name, i, bool(d.success), video))
+    episodes = _play_all(jobs, 1 if engine is not None else bounded_workers(workers, len(jobs), "export"), progress,
+                         demoset.task, engine)
     env_kwargs = {"jitter": False}
     meta: dict[str, Any] = {
         "format_written_by": "lapsim export", "env_id": layout.env_id, "env_kwargs": env_kwargs,
@@ -124,7 +138,7 @@ def export_set(set_dir: str | os.PathLike, fmt: str, out: str | os.PathLike, *, 
         if fmt == "lerobot":
             from lapsim.export.lerobot import write_lerobot
 
-            write_lerobot(tmp, episodes, layout, meta, demoset.subtasks)
+            write_lerobot(tmp, episodes, layout, meta, demoset.subtasks, video=video)
         else:
             from lapsim.export.robomimic import write_robomimic
 
@@ -151,7 +165,7 @@ def _umask() -> int:
     return mask
 
 
-def _play_all(jobs: list, workers: int, progress: bool, task: str) -> list:
+def _play_all(jobs: list, workers: int, progress: bool, task: str, engine: Any = None) -> list:
     from tqdm import tqdm
 
     from lapsim.export.episodes import play_job
@@ -159,7 +173,11 @@ def _play_all(jobs: list, workers: int, progress: bool, task: str) -> list:
     bar = tqdm(total=len(jobs), desc=f"export {task}", unit="episode", disable=not progress)
     out = []
     try:
-        if workers > 1:
+        if engine is not None:  # --cluster: one Ray task per demonstration, in demonstration order
+            for ep in engine.imap(play_job, jobs):
+                out.append(ep)
+                bar.update(1)
+        elif workers > 1:
             import multiprocessing as mp
             from concurrent.futures import ProcessPoolExecutor
 

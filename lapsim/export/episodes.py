@@ -11,6 +11,10 @@ the exported actions gives the same observations again (MuJoCo is deterministic)
 
 The episode stops when the environment says so (the task's success check holds, the physics went unstable,
 the time limit) or one second of simulated time after the recorded trajectory has ended.
+
+With ``video=(width, height)`` the endoscope camera is rendered before every step (the frame of
+``obs[k]``) and encoded while the episode plays (:mod:`lapsim.export.video`); the episode carries the MP4's
+bytes, one frame per step.
 """
 
 from __future__ import annotations
@@ -124,6 +128,7 @@ class Episode:
     timestamp: np.ndarray
     source_success: bool = True
     info: dict = field(default_factory=dict)
+    video: bytes | None = None  # the endoscope MP4, one frame per step (frame k: the scene of obs[k])
 
     def __len__(self) -> int:
         return int(self.actions.shape[0])
@@ -139,9 +144,10 @@ class Episode:
 
 
 def play_demonstration(task: str, t: Any, qpos: Any, label: Any, *, jitter_seed: int | None = None, name: str = "",
-                       index: int = 0, source_success: bool = True) -> Episode:
+                       index: int = 0, source_success: bool = True, video: tuple[int, int] | None = None) -> Episode:
     """Play one recorded joint trajectory (``t`` (T,) s, ``qpos`` (T, J) in the env's joint order, ``label``
-    (T,) subtask index) through the task's environment; see the module docstring."""
+    (T,) subtask index) through the task's environment; ``video``: (width, height) of an endoscope video to
+    render and encode; see the module docstring."""
     import gymnasium
 
     import lapsim.envs  # noqa: F401
@@ -153,6 +159,7 @@ def play_demonstration(task: str, t: Any, qpos: Any, label: Any, *, jitter_seed:
     if t.ndim != 1 or t.size < 1 or label.shape != t.shape or qpos.ndim != 2 or qpos.shape[0] != t.size:
         raise LapsimError(f"demonstration {name!r}: t, qpos and label disagree in length")
     env = gymnasium.make(env_id_for_task(task), jitter=False)
+    render = encoder = None
     try:
         u = env.unwrapped
         if qpos.shape[1] != u.n_actuated:
@@ -163,8 +170,15 @@ def play_demonstration(task: str, t: Any, qpos: Any, label: Any, *, jitter_seed:
         rows: dict[str, list] = {k: [] for k in ("obs", "next_obs", "actions", "rewards", "terminated", "truncated",
                                                   "success", "label", "timestamp")}
         info: dict = {}
+        if video is not None:
+            from lapsim.export.video import EpisodeVideo, FrameRenderer
+
+            render = FrameRenderer(u.scene.model, video[0], video[1])
+            encoder = EpisodeVideo(video[0], video[1], int(round(u.control_rate)))
         while True:
             now = float(u.scene.time)
+            if encoder is not None:
+                encoder.add(render(u.scene.data))
             action = policy(obs)
             nxt, reward, terminated, truncated, info = env.step(action)
             k = max(int(np.searchsorted(t_rel, now + 1e-9, side="right")) - 1, 0)
@@ -182,7 +196,13 @@ def play_demonstration(task: str, t: Any, qpos: Any, label: Any, *, jitter_seed:
                 break
         ep_info = {"unstable": bool(info.get("unstable", False)), "sim_time": float(u.scene.time),
                    "final_progress": float(info.get("progress", 0.0))}
+        mp4 = encoder.finish() if encoder is not None else None
+        encoder = None
     finally:
+        if encoder is not None:
+            encoder.abort()
+        if render is not None:
+            render.close()
         env.close()
     return Episode(name=name, index=int(index), jitter_seed=jitter_seed,
                    obs=np.asarray(rows["obs"], dtype=np.float64), next_obs=np.asarray(rows["next_obs"], dtype=np.float64),
@@ -191,11 +211,11 @@ def play_demonstration(task: str, t: Any, qpos: Any, label: Any, *, jitter_seed:
                    terminated=np.asarray(rows["terminated"], dtype=bool),
                    truncated=np.asarray(rows["truncated"], dtype=bool), success=np.asarray(rows["success"], dtype=bool),
                    label=np.asarray(rows["label"], dtype=np.int64), timestamp=np.asarray(rows["timestamp"]),
-                   source_success=bool(source_success), info=ep_info)
+                   source_success=bool(source_success), info=ep_info, video=mp4)
 
 
 def play_job(job: tuple) -> Episode:
     """Worker entry of :func:`play_demonstration` (a plain tuple, for process pools)."""
-    task, t, qpos, label, jitter_seed, name, index, success = job
+    task, t, qpos, label, jitter_seed, name, index, success, video = job
     return play_demonstration(task, t, qpos, label, jitter_seed=jitter_seed, name=name, index=index,
-                              source_success=success)
+                              source_success=success, video=video)

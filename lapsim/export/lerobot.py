@@ -18,7 +18,15 @@ dataset) and ``task_index``. A *task* is a subtask of the lapsim task (``meta/ta
 subtask names, made unique by :func:`task_texts`); ``task_index`` of a frame is the subtask the recorded
 operator was in. lapsim's own
 description of the export (environment id and kwargs, source set, joint names) is ``meta/lapsim.json``.
-No videos are written (``video_path`` null).
+
+Videos (``lapsim export --video``): the feature ``observation.images.endoscope`` (dtype ``video``, shape
+[height, width, 3], its ``info`` the codec, pixel format and fps), one MP4 per episode at
+``videos/observation.images.endoscope/chunk-CCC/file-FFF.mp4`` (``video_path``; LeRobot packs episodes
+into files up to a size and reads an episode's frames by its file and ``from_timestamp``, so one episode a
+file, from 0 s, is a valid packing and lets each worker encode its own), located by the episode rows'
+``videos/observation.images.endoscope/{chunk_index,file_index,from_timestamp,to_timestamp}``; frame k of
+an episode is the camera's view of ``observation.state`` k. Its statistics are LeRobot's for images: per
+channel, of pixel values scaled to [0, 1], shape [3, 1, 1]. Without videos ``video_path`` is null.
 """
 
 from __future__ import annotations
@@ -42,6 +50,7 @@ DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
 EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
+VIDEO_KEY = "observation.images.endoscope"
 
 
 def _features(layout: EnvLayout) -> dict:
@@ -137,10 +146,52 @@ def task_texts(subtasks: Sequence[str]) -> list[str]:
     return [f"{s} (subtask {k + 1} of {n})" if names.count(s) > 1 else s for k, s in enumerate(names)]
 
 
+def _video_feature(width: int, height: int, fps: int) -> dict:
+    from lapsim.export.video import CODEC_NAME, PIX_FMT
+
+    return {"dtype": "video", "shape": [int(height), int(width), 3], "names": ["height", "width", "channels"],
+            "info": {"video.height": int(height), "video.width": int(width), "video.codec": CODEC_NAME,
+                     "video.pix_fmt": PIX_FMT, "video.is_depth_map": False, "video.fps": int(fps),
+                     "video.channels": 3, "has_audio": False}}
+
+
+def _image_stats(path: Path, n_frames: int) -> dict[str, list]:
+    """LeRobot's image statistics of one video: per channel over every pixel of every frame, in [0, 1]."""
+    from lapsim.export.video import decode_frames
+
+    frames = decode_frames(path)
+    if frames.shape[0] != n_frames:
+        raise LapsimError(f"{path}: {frames.shape[0]} video frames for an episode of {n_frames} steps")
+    x = frames.reshape(-1, 3).astype(np.float64) / 255.0
+    out = {"min": x.min(axis=0), "max": x.max(axis=0), "mean": x.mean(axis=0), "std": x.std(axis=0)}
+    for q in QUANTILES:
+        out[f"q{int(round(q * 100)):02d}"] = np.quantile(x, q, axis=0)
+    res = {k: [[[float(c)]] for c in v] for k, v in out.items()}
+    res["count"] = [int(n_frames)]
+    return res
+
+
+def _merge_image_stats(per_ep: list[dict]) -> dict[str, list]:
+    """Dataset statistics from per-episode ones, weighted by frames (as LeRobot's aggregate_stats; its
+    quantiles are the frame-weighted means of the episodes')."""
+    w = np.array([s["count"][0] for s in per_ep], dtype=np.float64)
+    arr = {k: np.array([np.asarray(s[k], dtype=np.float64) for s in per_ep]) for k in per_ep[0] if k != "count"}
+    mean = np.tensordot(w, arr["mean"], axes=1) / w.sum()
+    var = np.tensordot(w, arr["std"] ** 2 + (arr["mean"] - mean) ** 2, axes=1) / w.sum()
+    out = {"min": arr["min"].min(axis=0), "max": arr["max"].max(axis=0), "mean": mean, "std": np.sqrt(var)}
+    for k in arr:
+        if k.startswith("q"):
+            out[k] = np.tensordot(w, arr[k], axes=1) / w.sum()
+    res = {k: np.asarray(v).tolist() for k, v in out.items()}
+    res["count"] = [int(w.sum())]
+    return res
+
+
 def write_lerobot(root: Path, episodes: Sequence[Episode], layout: EnvLayout, lapsim_meta: dict,
-                  subtasks: Sequence[str]) -> dict:
+                  subtasks: Sequence[str], video: tuple[int, int] | None = None) -> dict:
     """Write ``episodes`` into the (new, empty) folder ``root``; ``subtasks``: the source set's (its labels index
-    them); returns ``info.json``'s content."""
+    them); ``video``: (width, height) when every episode carries its endoscope MP4; returns ``info.json``'s
+    content."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -148,13 +199,17 @@ def write_lerobot(root: Path, episodes: Sequence[Episode], layout: EnvLayout, la
     if abs(fps - layout.control_rate) > 1e-9:
         raise LapsimError(f"LeRobot export: the control rate {layout.control_rate} Hz is not a whole number of fps")
     features = _features(layout)
+    data_features = list(features)
+    if video is not None:
+        features[VIDEO_KEY] = _video_feature(video[0], video[1], fps)
     tasks = task_texts(subtasks)
+    video_stats: list[dict] = []
     limit = DATA_FILES_SIZE_IN_MB * 1024 * 1024
     files: list[list[tuple[int, dict]]] = [[]]
     size = 0
     start = 0
     ep_rows = []
-    all_cols: dict[str, list] = {k: [] for k in features}
+    all_cols: dict[str, list] = {k: [] for k in data_features}
     for i, ep in enumerate(episodes):
         cols = _columns(ep, i, start, fps)
         nbytes = sum(c.nbytes for c in cols.values())
@@ -168,16 +223,32 @@ def write_lerobot(root: Path, episodes: Sequence[Episode], layout: EnvLayout, la
                "length": len(ep), "data/chunk_index": file_no // CHUNKS_SIZE,
                "data/file_index": file_no % CHUNKS_SIZE, "dataset_from_index": start,
                "dataset_to_index": start + len(ep), "meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0}
+        if video is not None:
+            if ep.video is None:
+                raise LapsimError(f"LeRobot export: episode {ep.name!r} has no video")
+            vpath = root / VIDEO_PATH.format(video_key=VIDEO_KEY, chunk_index=i // CHUNKS_SIZE,
+                                             file_index=i % CHUNKS_SIZE)
+            vpath.parent.mkdir(parents=True, exist_ok=True)
+            vpath.write_bytes(ep.video)
+            row.update({f"videos/{VIDEO_KEY}/chunk_index": i // CHUNKS_SIZE,
+                        f"videos/{VIDEO_KEY}/file_index": i % CHUNKS_SIZE,
+                        f"videos/{VIDEO_KEY}/from_timestamp": 0.0,
+                        f"videos/{VIDEO_KEY}/to_timestamp": len(ep) / float(fps)})
         for name, values in cols.items():
             for stat, v in _stats(values).items():
                 row[f"stats/{name}/{stat}"] = v
             all_cols[name].append(values)
+        if video is not None:
+            vs = _image_stats(vpath, len(ep))
+            video_stats.append(vs)
+            for stat, v in vs.items():
+                row[f"stats/{VIDEO_KEY}/{stat}"] = v
         ep_rows.append(row)
         start += len(ep)
     for file_no, members in enumerate(files):
         if not members:
             continue
-        cols = {k: np.concatenate([c[k] for _, c in members]) for k in features}
+        cols = {k: np.concatenate([c[k] for _, c in members]) for k in data_features}
         path = root / DATA_PATH.format(chunk_index=file_no // CHUNKS_SIZE, file_index=file_no % CHUNKS_SIZE)
         path.parent.mkdir(parents=True, exist_ok=True)
         pq.write_table(_arrow_table(cols), path, compression="snappy")
@@ -186,12 +257,14 @@ def write_lerobot(root: Path, episodes: Sequence[Episode], layout: EnvLayout, la
     pq.write_table(pa.Table.from_pylist(ep_rows), ep_path, compression="snappy")
     pq.write_table(_tasks_table(tasks), root / "meta" / "tasks.parquet")
     stats = {name: _stats(np.concatenate(vals)) for name, vals in all_cols.items() if vals}
+    if video_stats:
+        stats[VIDEO_KEY] = _merge_image_stats(video_stats)
     n = len(episodes)
     info = {
         "codebase_version": CODEBASE_VERSION, "robot_type": layout.robot, "total_episodes": n, "total_frames": start,
         "total_tasks": len(tasks), "chunks_size": CHUNKS_SIZE, "data_files_size_in_mb": DATA_FILES_SIZE_IN_MB,
         "video_files_size_in_mb": VIDEO_FILES_SIZE_IN_MB, "fps": fps, "splits": {"train": f"0:{n}"},
-        "data_path": DATA_PATH, "video_path": None, "features": features,
+        "data_path": DATA_PATH, "video_path": VIDEO_PATH if video is not None else None, "features": features,
     }
     _write_json(root / "meta" / "info.json", info)
     _write_json(root / "meta" / "stats.json", stats)
