@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 
-__all__ = ["TASK_METHODS", "fit_task_model", "task_summary_lines", "part_csv_paths", "still_arms"]
+__all__ = ["TASK_METHODS", "fit_task_model", "task_summary_lines", "part_csv_paths", "still_arms", "task_anchors"]
 
 #: the methods whose default output is a whole-task bundle
 TASK_METHODS = ("gmr", "keypoints", "average", "tpgmm")
@@ -106,10 +106,31 @@ def fit_task_model(ds, method: str, fit: Callable, **kw) -> tuple[Any, dict, lis
     timings["fit"] = total_fit
     still = sorted(set(ds.arms) - {p.arm for p in parts})
     bundle = TaskModel(parts, task=ds.task, robot=ds.robot, rate=float(ds.rate), method=method, arms=list(ds.arms),
-                       subtasks=list(ds.subtasks), still_arms=still)
+                       subtasks=list(ds.subtasks), still_arms=still, anchors=task_anchors(ds, parts, method))
     extra = {"form": "task_model", "model_kind": TaskModel.model_kind, "arms": list(ds.arms),
              "subtasks": list(ds.subtasks), "still_arms": still, "n_parts": len(parts), "parts": reports}
     return bundle, extra, csvs, figs
+
+
+def task_anchors(ds, parts, method: str) -> dict | None:
+    """The object frames a closed-loop replay re-anchors a gmr / keypoints / average bundle's paths on
+    (:attr:`lapsim.learn.task_model.TaskModel.anchors`): per moving arm and subtask the object's mean pose at
+    the subtask's start in the demonstrations (:func:`lapsim.learn.adapters.object_anchor`), and the subtasks'
+    mean phases (:func:`~lapsim.learn.adapters.subtask_phases`). None for a set without object frames (a
+    schema 1 set: the bundle replays open loop) and for tpgmm (its parts hold their frames)."""
+    if method == "tpgmm" or not getattr(ds, "has_frames", False):
+        return None
+    from lapsim.learn.adapters import object_anchor, subtask_phases
+    from lapsim.tasks.frames import subtask_frames
+
+    frames = subtask_frames(ds.task, ds.subtasks)
+    arms = list(dict.fromkeys(p.arm for p in parts))
+    entries = []
+    for k in range(len(ds.subtasks)):
+        frame = frames[k] if frames[k] in tuple(ds.frame_names) else None
+        for arm in arms:
+            entries.append({"arm": arm, "subtask": k, **object_anchor(ds, k, arm, frame, grasp_frames=frames)})
+    return {"phases": subtask_phases(ds), "parts": entries}
 
 
 def task_summary_lines(rep: dict) -> list[str]:

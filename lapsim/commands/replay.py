@@ -37,6 +37,20 @@ def write_rrd(path: str | os.PathLike, result: ReplayResult, name: str = "replay
     return Path(path)
 
 
+def _baseline(plan, models, demoset, kw: dict):
+    """The open-loop baseline of a closed-loop plan, on the same scenes: (what it is, the plan, replay_many's
+    keywords). A TP-GMM model: the same controller with the objects where the nominal layout puts them, no
+    re-planning, no retries. A gmr / keypoints / average model: the method's own open-loop plan (GMR and
+    joint-space key points in joint space, tip-space key points and averages through the IK where they were
+    demonstrated), an IK miss or range violation counted as a failure of that scene."""
+    if getattr(plan.bundle, "method", None) == "tpgmm":
+        return ("open loop (objects at the nominal layout, no re-planning, no retries)", plan,
+                {**kw, "closed_loop": {"open_loop": True}})
+    base = make_plan(models, demoset=demoset, relative=False, closed_loop=False)
+    return (f"open loop (the method's own plan: {base.description}; no re-planning, no retries)", base,
+            {**kw, "on_unreachable": "report"})
+
+
 def add_replay_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """The arguments of ``lapsim replay`` (the lead adds the subparser; :func:`run_replay` handles it)."""
     parser.add_argument("models", nargs="+", metavar="MODEL",
@@ -64,9 +78,10 @@ def add_replay_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPa
                              "builder's limit), tissue stiffness +-30 %%, instrument start joints +-0.05 rad / 5 mm "
                              "(lapsim.replay.perturb); 'jitter' the scene builders' default jitter alone")
     parser.add_argument("--no-baseline", action="store_true",
-                        help="a model in the object frames (--method tpgmm) is also replayed open loop on the same "
-                             "scenes (objects where the nominal layout puts them, no re-planning, no retries) and "
-                             "reported beside; this leaves that out")
+                        help="a model replayed closed loop is also replayed open loop on the same scenes and "
+                             "reported beside (tpgmm: objects where the nominal layout puts them, no re-planning, "
+                             "no retries; gmr / keypoints / average: the method's own open-loop plan); this leaves "
+                             "that out")
     parser.add_argument("--workers", type=int, default=None, metavar="W",
                         help="replay the perturbed scenes in W processes (default 1; with --cluster: Ray tasks in "
                              "flight, default every CPU of the cluster)")
@@ -122,14 +137,14 @@ def run_replay(args: argparse.Namespace) -> int:
         summary = replay_many(plan, task, n=args.n, seed=args.seed, progress=not args.no_progress,
                               workers=args.workers, **kw)
         if isinstance(plan, ObjectPlan) and not args.no_baseline:
-            base = replay_many(plan, task, n=args.n, seed=args.seed, progress=not args.no_progress,
-                               workers=args.workers, closed_loop={"open_loop": True}, **kw)
+            base_kind, base_plan, base_kw = _baseline(plan, models, demoset, kw)
+            base = replay_many(base_plan, task, n=args.n, seed=args.seed, progress=not args.no_progress,
+                               workers=args.workers, **base_kw)
     print(format_table(nominal, summary))
     cov = coverage(task.robot, PRESETS[args.perturb])
     extra = {"models": [str(m) for m in args.models], "perturbation": {"preset": args.perturb, **cov}}
     if base is not None:
-        extra["baseline"] = {"kind": "open loop (objects at the nominal layout, no re-planning, no retries)",
-                             **base.to_dict()}
+        extra["baseline"] = {"kind": base_kind, **base.to_dict()}
         print(f"open-loop baseline on the same {base.n} scenes: {base.successes}/{base.n}; closed loop "
               f"{summary.successes}/{summary.n}")
     for gap in cov["not_covered"]:

@@ -24,7 +24,8 @@ import numpy as np
 from lapsim.errors import LapsimError
 
 __all__ = ["DemoArrays", "demoset_arrays", "curves_from_demos", "observations_from_demo", "segment_pairs",
-           "default_subtask", "arm_index", "ObjectPartData", "object_part_data", "START_FRAME"]
+           "default_subtask", "arm_index", "ObjectPartData", "object_part_data", "START_FRAME",
+           "object_anchor", "subtask_phases"]
 
 SPACES = ("joint", "tip")
 
@@ -243,6 +244,51 @@ def object_part_data(ds, subtask: int, arm: int | str, frame: str | None, n: int
                           quat_local=mean, durations=durs, path_mm=float(np.mean(paths)), demo_names=used,
                           expects=sorted(k for k, c in seen.items() if 2 * c > len(pos_l)),
                           **_held_summary(held, len(pos_l)))
+
+
+def object_anchor(ds, subtask: int, arm: str, frame: str | None, grasp_frames=None) -> dict:
+    """What a closed-loop replay of any method's learned path of ``arm`` over ``subtask`` needs to re-anchor it
+    on the object (plain JSON): ``frame`` (the subtask's object frame or None), ``obj_pos`` / ``obj_quat`` (its
+    mean pose, task frame, m and wxyz, at the subtask's first sample over the demonstrations; absent without a
+    frame), ``duration_s``, ``path_mm``, ``n_demos``, ``expects`` and, where the arm holds an object when the
+    subtask starts, ``held_frame`` and ``held_offset`` (as :func:`object_part_data` finds them)."""
+    from lapsim.geometry import quat_mean
+
+    data = object_part_data(ds, subtask, arm, frame, n=2, grasp_frames=grasp_frames)
+    out = {"frame": frame, "duration_s": float(np.mean(data.durations)), "path_mm": data.path_mm,
+           "n_demos": len(data.positions), "expects": list(data.expects)}
+    if data.held_frame is not None:
+        out.update(held_frame=data.held_frame, held_offset=list(data.held_offset))
+    if frame is not None:
+        used = set(data.demo_names)
+        ps, qs = [], []
+        for d in _demos(ds):
+            if d.name not in used:
+                continue
+            fp, fq = d.frame(frame)
+            i = d.segment(int(subtask)).start
+            ps.append(np.asarray(fp[i], dtype=np.float64))
+            qs.append(np.asarray(fq[i], dtype=np.float64))
+        out["obj_pos"] = [float(v) for v in np.mean(ps, axis=0)]
+        out["obj_quat"] = [float(v) for v in quat_mean(np.stack(qs))]
+    return out
+
+
+def subtask_phases(ds) -> list[list[float]]:
+    """Per subtask, the mean [start, end] of its samples as fractions of the demonstration's duration (how a
+    path learned over whole demonstrations on a mean time base is cut into subtasks)."""
+    out = []
+    for k in range(len(ds.subtasks)):
+        rows = []
+        for d in _demos(ds):
+            n = len(d)
+            idx = np.flatnonzero(np.asarray(d.label) == k)
+            if idx.size and n > 1:
+                rows.append([idx[0] / (n - 1), min(idx[-1] + 1, n - 1) / (n - 1)])
+        if not rows:
+            raise LapsimError(f"demonstration set: no demonstration has samples of subtask {k}")
+        out.append([float(v) for v in np.mean(rows, axis=0)])
+    return out
 
 
 def _held_summary(held: dict, n: int) -> dict:

@@ -76,8 +76,13 @@ class TaskModel:
 
     def __init__(self, parts: Sequence[TaskPart] = (), *, task: str | None = None, robot: str | None = None,
                  rate: float | None = None, method: str | None = None, arms: Sequence[str] = (),
-                 subtasks: Sequence[str] = (), still_arms: Sequence[str] = ()):
+                 subtasks: Sequence[str] = (), still_arms: Sequence[str] = (), anchors: dict | None = None):
         self.parts = list(parts)
+        #: gmr / keypoints / average bundles learned on a set with object frames: where each subtask's object
+        #: was in the demonstrations (``{"phases": [[u0, u1] per subtask], "parts": [{"arm", "subtask",
+        #: "frame", "obj_pos", "obj_quat", "duration_s", "path_mm", "n_demos", "expects", ...}]}``), so that a
+        #: replay re-anchors the learned paths on the objects where they are (closed loop); None: open loop
+        self.anchors = anchors
         self.still_arms = list(still_arms)  # arms that never move in the demonstrations: no part, a replay holds them
         self.task, self.robot, self.rate, self.method = task, robot, rate, method
         self.arms, self.subtasks = list(arms), list(subtasks)
@@ -135,6 +140,8 @@ class TaskModel:
         meta = {"task": self.task, "robot": self.robot, "rate": self.rate, "method": self.method,
                 "arms": list(self.arms), "subtasks": list(self.subtasks), "still_arms": list(self.still_arms),
                 "parts": entries}
+        if self.anchors is not None:
+            meta["anchors"] = self.anchors
         return save_model(path, self.model_kind, arrays, json_ready(meta, nonfinite="raise", where="TaskModel"))
 
     @classmethod
@@ -204,8 +211,10 @@ class TaskModel:
         moving = sorted({p.arm for p in parts} & set(meta.get("still_arms", [])))
         if moving:
             raise LapsimError(f"{what}: field 'still_arms' names arm {moving[0]!r}, which has a part")
+        anchors = _check_anchors(meta.get("anchors"), what, meta.get("subtasks", []))
         out = cls(parts, task=meta.get("task"), robot=meta.get("robot"), rate=rate, method=meta.get("method"),
-                  arms=meta.get("arms", []), subtasks=meta.get("subtasks", []), still_arms=meta.get("still_arms", []))
+                  arms=meta.get("arms", []), subtasks=meta.get("subtasks", []), still_arms=meta.get("still_arms", []),
+                  anchors=anchors)
         out.meta_ = meta
         return out
 
@@ -241,3 +250,46 @@ def _part_extras(arrays, e: dict, i: int, where: str, what: str, kind: str, mode
             raise LapsimError(f"{where}: the TP-GMM has {model.n_frames_} frames; a part with object frame "
                               f"{frame!r} has {1 + (frame is not None)} (the start frame and the object's)")
     return quat, info
+
+
+def _finite(v, n: int | None = None) -> bool:
+    if n is not None:
+        return isinstance(v, list) and len(v) == n and all(_finite(x) for x in v)
+    return not isinstance(v, bool) and isinstance(v, (int, float)) and bool(np.isfinite(v))
+
+
+def _check_anchors(anchors, what: str, subtasks) -> dict | None:
+    """The bundle's ``anchors`` field checked (see :attr:`TaskModel.anchors`), or None when absent."""
+    if anchors is None:
+        return None
+    where = f"{what}: field 'anchors'"
+    if not isinstance(anchors, dict) or not isinstance(anchors.get("phases"), list) \
+            or not isinstance(anchors.get("parts"), list):
+        raise LapsimError(f"{where} must be a mapping with lists 'phases' and 'parts'")
+    phases = anchors["phases"]
+    if len(phases) != len(subtasks) or not all(_finite(p, 2) and 0.0 <= p[0] <= p[1] <= 1.0 for p in phases):
+        raise LapsimError(f"{where}: 'phases' must hold one [start, end] in [0, 1] per subtask ({len(subtasks)})")
+    if len(anchors["parts"]) > _MAX_PARTS:
+        raise LapsimError(f"{where}: 'parts' lists {len(anchors['parts'])} entries, over the {_MAX_PARTS} limit")
+    seen = set()
+    for i, e in enumerate(anchors["parts"]):
+        at = f"{where} 'parts' entry {i}"
+        if not isinstance(e, dict) or not isinstance(e.get("arm"), str) or isinstance(e.get("subtask"), bool) \
+                or not isinstance(e.get("subtask"), int) or not 0 <= e["subtask"] < len(subtasks):
+            raise LapsimError(f"{at}: needs an 'arm' name and a 'subtask' index below {len(subtasks)}")
+        if (e["arm"], e["subtask"]) in seen:
+            raise LapsimError(f"{at}: a second entry for arm {e['arm']!r}, subtask {e['subtask']}")
+        seen.add((e["arm"], e["subtask"]))
+        frame = e.get("frame")
+        if frame is not None and (not isinstance(frame, str) or not frame):
+            raise LapsimError(f"{at}: 'frame' must be an object frame name or null, got {frame!r}")
+        if frame is not None and not (_finite(e.get("obj_pos"), 3) and _finite(e.get("obj_quat"), 4)
+                                      and abs(float(np.linalg.norm(e["obj_quat"])) - 1.0) < 1e-6):
+            raise LapsimError(f"{at}: 'obj_pos' must be 3 finite numbers and 'obj_quat' a unit quaternion")
+        if not _finite(e.get("duration_s")) or e["duration_s"] < 0 or not _finite(e.get("path_mm")):
+            raise LapsimError(f"{at}: 'duration_s' and 'path_mm' must be finite numbers >= 0")
+        if not isinstance(e.get("expects", []), list) or not all(isinstance(x, str) for x in e.get("expects", [])):
+            raise LapsimError(f"{at}: 'expects' must be a list of event kinds")
+        if e.get("held_offset") is not None and not _finite(e.get("held_offset"), 3):
+            raise LapsimError(f"{at}: 'held_offset' must be 3 finite numbers")
+    return anchors

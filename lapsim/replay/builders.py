@@ -291,9 +291,9 @@ def plan_from_demo(demo, arms: Sequence[str] | None = None) -> Plan:
                 description=f"recorded joint trajectory of demonstration {demo.name!r}")
 
 
-def make_plan(source: Any, *, demoset=None, relative: bool = False) -> Plan:
+def make_plan(source: Any, *, demoset=None, relative: bool = False, closed_loop: bool = True) -> Plan:
     """A :class:`Plan` from a plan, a segment, a demonstration, one or several learned models (or
-    :class:`LoadedModel` files), or a mapping ``{"t": (T,), "q": {arm: (T, n)}, "joints": {arm: names}}``."""
+    :class:`LoadedModel` files; ``closed_loop=False``: a whole-task model as its method's open-loop plan), or a mapping ``{"t": (T,), "q": {arm: (T, n)}, "joints": {arm: names}}``."""
     from lapsim.demos import Demonstration
 
     from lapsim.replay.plan import ObjectPlan
@@ -317,7 +317,7 @@ def make_plan(source: Any, *, demoset=None, relative: bool = False) -> Plan:
     if any(type(unwrap(it)[0]).__name__ == "TaskModel" for it in items):
         if len(items) != 1:
             raise LapsimError("replay: a whole-task model (task_model) is played on its own; give it alone")
-        return plan_from_task_model(items[0], demoset, relative=relative)
+        return plan_from_task_model(items[0], demoset, relative=relative, closed_loop=closed_loop)
     kinds = set()
     for it in items:
         model = unwrap(it)[0]
@@ -396,15 +396,21 @@ def task_model_items(source: Any) -> list:
     return items, jaws
 
 
-def plan_from_task_model(source: Any, demoset=None, *, relative: bool = False) -> Plan:
+def plan_from_task_model(source: Any, demoset=None, *, relative: bool = False, closed_loop: bool = True) -> Plan:
     """A whole-task model (:class:`~lapsim.learn.task_model.TaskModel`): its GMR parts on one time base
     (:func:`plan_from_gmr`), its key-point parts per arm on one time base, or its averages chained per
     subtask through IK (:func:`plan_from_averages`); the jaw of the Cartesian parts is the profile stored in
-    the model (the set's mean jaw when it was learned), or ``demoset``'s when given."""
+    the model (the set's mean jaw when it was learned), or ``demoset``'s when given.
+
+    A TP-GMM model, and (``closed_loop``, the default) a model learned on a set with object frames, is an
+    :class:`~lapsim.replay.plan.ObjectPlan`: played closed loop, its paths re-anchored on the objects where the
+    scene has them (``closed_loop=False``: the method's own open-loop plan, the baseline)."""
+    from lapsim.replay.paths import has_anchors
+
     items, jaws = task_model_items(source)
     kinds = {it.kind for it in items}
     where = unwrap(source)[2]
-    if kinds == {"tpgmm"}:
+    if kinds == {"tpgmm"} or (closed_loop and has_anchors(unwrap(source)[0]) and not relative):
         from lapsim.replay.plan import ObjectPlan
 
         return ObjectPlan(unwrap(source)[0], where)

@@ -40,23 +40,55 @@ _MIN_STEPS = 2
 
 
 def is_object_model(source) -> bool:
-    """Whether ``source`` (a TaskModel, a LoadedModel of one, or a one-item list) is a TP-GMM whole-task model."""
+    """Whether ``source`` (a TaskModel, a LoadedModel of one, or a one-item list) is a whole-task model that
+    replays closed loop: a TP-GMM one, or a gmr / keypoints / average one learned on a set with object frames."""
+    from lapsim.replay.paths import has_anchors
     from lapsim.replay.sources import unwrap
 
     if isinstance(source, (list, tuple)) and len(source) == 1:
         source = source[0]
     model = unwrap(source)[0]
-    return type(model).__name__ == "TaskModel" and getattr(model, "method", None) == "tpgmm"
+    return type(model).__name__ == "TaskModel" and (getattr(model, "method", None) == "tpgmm" or has_anchors(model))
+
+
+def object_infos(bundle) -> list[tuple[str, int, dict]]:
+    """(arm, subtask, info) of every part a closed-loop replay plays: a TP-GMM bundle's parts, or the anchors
+    of a re-anchored one."""
+    if getattr(bundle, "method", None) == "tpgmm" or getattr(bundle, "anchors", None) is None:
+        return [(p.arm, int(p.subtask), p.info) for p in bundle.parts]
+    return [(e["arm"], int(e["subtask"]), e) for e in bundle.anchors["parts"]]
+
+
+def describe(bundle, where: str) -> str:
+    method = getattr(bundle, "method", None)
+    if method == "tpgmm" or getattr(bundle, "anchors", None) is None:
+        return f"whole-task model {where}: TP-GMM in the object frames, closed loop"
+    return f"whole-task model {where}: {method} paths re-anchored in the object frames, closed loop"
 
 
 def object_plan_summary(bundle, where: str) -> dict[str, Any]:
-    subs = sorted({p.subtask for p in bundle.parts})
-    return {"description": f"whole-task model {where}: TP-GMM in the object frames, closed loop",
-            "robot": bundle.robot, "task": bundle.task, "arms": sorted({p.arm for p in bundle.parts}),
-            "duration_s": float(sum(max(p.info["duration_s"] for p in bundle.parts if p.subtask == k) for k in subs)),
+    infos = object_infos(bundle)
+    subs = sorted({k for _, k, _ in infos})
+    return {"description": describe(bundle, where),
+            "robot": bundle.robot, "task": bundle.task, "arms": sorted({a for a, _, _ in infos}),
+            "duration_s": float(sum(max(i["duration_s"] for _, s, i in infos if s == k) for k in subs)),
             "n_segments": len(subs),
             "segments": [{"name": f"{k}: {bundle.subtasks[k] if k < len(bundle.subtasks) else k}", "kind": "object",
-                          "frame": next(p.info["frame"] for p in bundle.parts if p.subtask == k)} for k in subs]}
+                          "frame": next(i["frame"] for _, s, i in infos if s == k)} for k in subs]}
+
+
+def _slerp_rows(q0, q1, w):
+    """Row-wise SLERP of unit quaternions (n, 4) -> (n, 4) at fractions ``w`` (n,), the short way round."""
+    q1 = np.where((np.sum(q0 * q1, axis=1) < 0.0)[:, None], -q1, q1)
+    d = np.clip(np.sum(q0 * q1, axis=1), -1.0, 1.0)
+    om = np.arccos(d)
+    so = np.sin(om)
+    small = so < 1e-9
+    safe = np.where(small, 1.0, so)
+    a = np.where(small, 1.0 - w, np.sin((1.0 - w) * om) / safe)
+    b = np.where(small, w, np.sin(w * om) / safe)
+    out = a[:, None] * q0 + b[:, None] * q1
+    return out / np.linalg.norm(out, axis=1, keepdims=True)
 
 
 def _smooth(u):
@@ -75,6 +107,10 @@ class ObjectController(Controller):
         from lapsim.sim.proxies import ClipProxy, CutProxy, GraspProxy
         from lapsim.tasks.frames import frame_reader
 
+        if type(bundle).__name__ == "TaskModel" and bundle.method != "tpgmm":
+            from lapsim.replay.paths import path_parts
+
+            bundle = path_parts(bundle, scene)  # any method's learned paths, re-anchored in the object frames
         self.bundle = bundle
         self.open_loop = bool(open_loop)
         self.reader = frame_reader(task, scene)
@@ -88,6 +124,7 @@ class ObjectController(Controller):
         self.replan_period, self.max_retries = float(replan_period), int(max_retries)
         self.grasp = {p.arm: p for p in scene.proxies if isinstance(p, GraspProxy)}
         self.kinds = {"cut": CutProxy, "clip": ClipProxy}
+        self._roll_jid: dict = {}
         self.n_replans = 0
         self.retries: list[dict] = []
         self.misses: list[dict] = []
@@ -124,7 +161,7 @@ class ObjectController(Controller):
         starting alike) cannot tell the frames apart by their variances; the prior says what they cannot: a
         motion leaves where the tool was and arrives where the object is. With demonstrations of varied
         layouts the learned covariances weigh in as well."""
-        from lapsim.geometry import multiply, slerp
+        from lapsim.geometry import multiply
         from lapsim.learn.tpgmm import gaussian_product, time_gmr
 
         model = part.model
@@ -132,8 +169,14 @@ class ObjectController(Controller):
         P = len(A)
         sigma = max(float(part.info.get("path_mm", 0.0)), 5.0) / 1000.0
         means, covs = np.empty((u.size, P, 3)), np.empty((u.size, P, 3, 3))
+        local = getattr(part, "local", None)
         for p in range(P):
-            m_p, c_p = time_gmr(model.priors_, model.means_[:, p], model.covariances_[:, p], u)
+            if local is not None:  # a learned path seen from frame p: no spread of its own, the prior decides
+                src = np.linspace(0.0, 1.0, local.shape[0])
+                m_p = np.stack([np.interp(u, src, local[:, p, c]) for c in range(3)], axis=1)
+                c_p = np.broadcast_to(1e-10 * np.eye(3), (u.size, 3, 3))
+            else:
+                m_p, c_p = time_gmr(model.priors_, model.means_[:, p], model.covariances_[:, p], u)
             means[:, p] = m_p @ A[p].T + b[p]
             covs[:, p] = np.einsum("ij,tjk,lk->til", A[p], c_p, A[p])
         if P == 2:
@@ -154,7 +197,7 @@ class ObjectController(Controller):
             w0 = 1.0 / np.trace(covs[:, 0], axis1=1, axis2=2)
             w1 = 1.0 / np.trace(covs[:, 1], axis1=1, axis2=2)
             w = w1 / (w0 + w1)
-            quat = np.stack([slerp(q_world[0][i], q_world[1][i], float(w[i])) for i in range(u.size)])
+            quat = _slerp_rows(q_world[0], q_world[1], w)
         delta = getattr(self, "_held_delta", {}).get(arm)
         if delta is not None:  # the held object goes where the demonstrations took theirs, however it sits now
             from lapsim.geometry import to_matrix
@@ -164,7 +207,7 @@ class ObjectController(Controller):
             u0, p0, q0 = anchor
             fade = 1.0 - _smooth((u - u0) / max(1.0 - u0, 1e-9))
             pos = pos + fade[:, None] * (p0 - pos[0])[None, :]
-            quat = np.stack([slerp(quat[i], q0, float(fade[i])) if fade[i] > 0 else quat[i] for i in range(u.size)])
+            quat = _slerp_rows(quat, np.broadcast_to(np.asarray(q0, float), quat.shape), fade)
         return pos, quat, obj
 
     def _held_correction(self, arm, part, start):
@@ -222,12 +265,16 @@ class ObjectController(Controller):
         return mj_quat2mat(site_pose(self.scene.model, d, f"{arm}/tip", frame_site=self.frame)[1])
 
     def _roll_axis(self, arm, ik, q, r, R_now):
-        """The roll joint's axis in the tip frame (by turning the roll a little)."""
-        q2 = q.copy()
-        q2[r] += 1e-3
-        R2 = self._fk_rot(arm, ik, q2)
-        E = R_now.T @ R2
-        v = np.array([E[2, 1] - E[1, 2], E[0, 2] - E[2, 0], E[1, 0] - E[0, 1]])
+        """The roll joint's axis in the tip frame, from the kinematics :meth:`_fk_rot` just computed (MuJoCo's
+        joint axis in the world, seen from the task frame, then from the tip)."""
+        jid = self._roll_jid.get(arm)
+        if jid is None:
+            jid = self._roll_jid[arm] = self.mj.mj_name2id(self.scene.model, self.mj.mjtObj.mjOBJ_JOINT, f"{arm}/roll")
+        a = np.array(self.fk.xaxis[jid], dtype=float)
+        if self.frame is not None:
+            fid = self.mj.mj_name2id(self.scene.model, self.mj.mjtObj.mjOBJ_SITE, self.frame)
+            a = self.fk.site_xmat[fid].reshape(3, 3).T @ a
+        v = R_now.T @ a
         n = np.linalg.norm(v)
         return v / n if n > 0 else np.array([0.0, 0.0, 1.0])
 

@@ -46,7 +46,13 @@ class Tracker:
         self.mx = {a: {} for a in arms}
         self.n = {a: {} for a in arms}
 
-    def add(self, arm: str, channel: str, err: np.ndarray) -> None:
+    def add(self, arm: str, channel: str, err: np.ndarray | float) -> None:
+        if isinstance(err, float):  # one value (the tip's distance): no array to build
+            ss, mx, n = self.ss[arm], self.mx[arm], self.n[arm]
+            ss[channel] = ss.get(channel, 0.0) + err * err
+            mx[channel] = max(mx.get(channel, 0.0), abs(err))
+            n[channel] = n.get(channel, 0) + 1
+            return
         err = np.abs(np.asarray(err, dtype=np.float64).reshape(-1))
         if err.size == 0:
             return
@@ -105,6 +111,8 @@ class Controller:
             names = scene.joint_names[arm]
             self.jaw_idx[arm] = next((names.index(j) for j in self.jaw_joints if j in names), None)
         self.fk = mujoco.MjData(m)
+        self._tip_sid = {arm: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, f"{arm}/tip") for arm in scene.arms}
+        self._frame_sid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, self.frame) if self.frame else -1
         self.tracker = Tracker(scene.arms)
         self.ik_solves = 0
         self.ik_failures: list[dict] = []
@@ -120,15 +128,22 @@ class Controller:
         self._iks: dict = {}
 
     # -- helpers
-    def _tip_fk(self, q_cmd: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
-        from lapsim.sim.kinematics import site_pose
+    def _tip_pos(self, d, arm: str) -> np.ndarray:
+        """The tool tip's position (task frame) in ``d`` (its kinematics up to date)."""
+        x = d.site_xpos[self._tip_sid[arm]]
+        if self._frame_sid < 0:
+            return x.copy()
+        return d.site_xmat[self._frame_sid].reshape(3, 3).T @ (x - d.site_xpos[self._frame_sid])
 
+    def _tip_fk(self, q_cmd: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+        if not q_cmd:
+            return {}
         d = self.fk
         d.qpos[:] = self.scene.data.qpos
         for arm, q in q_cmd.items():
             d.qpos[self.qadr[arm]] = q
         self.mj.mj_kinematics(self.scene.model, d)
-        return {arm: site_pose(self.scene.model, d, f"{arm}/tip", frame_site=self.frame)[0] for arm in q_cmd}
+        return {arm: self._tip_pos(d, arm) for arm in q_cmd}
 
     def _ik(self, arm: str, restarts: int):
         from lapsim.sim.kinematics import ArmIK
@@ -256,7 +271,7 @@ class Controller:
                 self.tracker.add(arm, "jaw", err[ji:ji + 1])
             self.tracker.add(arm, "joint", err[mask & hinge])
             self.tracker.add(arm, "slide", err[mask & ~hinge])
-            self.tracker.add(arm, "tip", np.linalg.norm(scene.tip_pose(arm)[0] - tips_cmd[arm]))
+            self.tracker.add(arm, "tip", float(np.linalg.norm(self._tip_pos(scene.data, arm) - tips_cmd[arm])))
         if label is not None:
             self.label = int(label)
         if self.frames is not None and (self.steps % self.record_every == 0):

@@ -178,8 +178,9 @@ class Plan:
 
 @dataclass
 class ObjectPlan:
-    """A whole-task model learned in the object frames (TP-GMM parts), played closed loop: its paths are made
-    on the scene when each subtask starts, from the poses of the objects then
+    """A whole-task model learned in the object frames (TP-GMM parts), or any method's whole-task model with
+    the object frames of its demonstrations (re-anchored, :mod:`lapsim.replay.paths`), played closed loop: its
+    paths are made on the scene when each subtask starts, from the poses of the objects then
     (:class:`lapsim.replay.closed_loop.ObjectController`)."""
 
     bundle: Any
@@ -196,7 +197,9 @@ class ObjectPlan:
 
     @property
     def description(self) -> str:
-        return f"whole-task model {self.where}: TP-GMM in the object frames, closed loop"
+        from lapsim.replay.closed_loop import describe
+
+        return describe(self.bundle, self.where)
 
     @property
     def arms(self) -> tuple[str, ...]:
@@ -204,8 +207,7 @@ class ObjectPlan:
 
     @property
     def duration(self) -> float:
-        subs = sorted({p.subtask for p in self.bundle.parts})
-        return float(sum(max(p.info["duration_s"] for p in self.bundle.parts if p.subtask == k) for k in subs))
+        return float(self.summary()["duration_s"])
 
     def summary(self) -> dict[str, Any]:
         from lapsim.replay.closed_loop import object_plan_summary

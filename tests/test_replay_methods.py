@@ -1,0 +1,117 @@
+"""Closed-loop replay of every method's whole-task model (issue 12, parts 2-4): GMR, key points and averaged
+motions learned on nominal demonstrations, their paths re-anchored on the objects where the physics puts
+them, with the method's own open-loop plan as the baseline."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from lapsim.errors import LapsimError
+
+
+@pytest.fixture(scope="module")
+def td_set(tmp_path_factory):
+    """Three nominal tissue divisions recorded with their object frames (schema 2)."""
+    from lapsim.record.produce import record_task
+
+    out = tmp_path_factory.mktemp("td") / "set"
+    record_task("tissue_division", 3, out, seed=5, progress=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def models(td_set, tmp_path_factory):
+    from lapsim.commands.learn import learn
+
+    out = tmp_path_factory.mktemp("tdm")
+    paths = {}
+    for method in ("average", "gmr"):
+        paths[method] = out / f"{method}.npz"
+        learn(str(td_set), method, paths[method])
+    return paths
+
+
+def test_anchors_are_the_objects_mean_pose_at_each_subtask_start(td_set, models):
+    from lapsim.demos import load_set
+    from lapsim.learn import load
+
+    ds = load_set(td_set)
+    m = load(models["average"])
+    assert m.anchors is not None and len(m.anchors["phases"]) == len(ds.subtasks)
+    k = ds.subtasks.index("Grasp and stretch duct")
+    e = next(e for e in m.anchors["parts"] if e["arm"] == "left" and e["subtask"] == k)
+    assert e["frame"] == "duct grasp point" and "grasp" in e["expects"]
+    # brute force: the frame's position at the first sample labelled k, averaged over the demonstrations
+    firsts = []
+    for d in ds.demos:
+        i = int(np.flatnonzero(np.asarray(d.label) == k)[0])
+        firsts.append(d.frame("duct grasp point")[0][i])
+    np.testing.assert_allclose(e["obj_pos"], np.mean(firsts, axis=0), atol=1e-12)
+    assert abs(np.linalg.norm(e["obj_quat"]) - 1.0) < 1e-9
+    # the phases are in order and cover the demonstration
+    ph = np.asarray(m.anchors["phases"])
+    assert ph[0, 0] == 0.0 and abs(ph[-1, 1] - 1.0) < 1e-9 and np.all(np.diff(ph[:, 0]) > 0)
+
+
+def test_damaged_anchors_are_refused_naming_the_field(models, tmp_path):
+    from lapsim.learn import load
+
+    from lapsim.learn._persist import _HEADER
+
+    arrays = dict(np.load(models["average"], allow_pickle=False))
+    header = json.loads(str(arrays[_HEADER]))
+    first = header["meta"]["anchors"]["parts"][0]
+    assert first["frame"] is not None  # the first subtask acts on an object
+    first["obj_quat"] = [2.0, 0.0, 0.0, 0.0]
+    arrays[_HEADER] = np.array(json.dumps(header))
+    bad = tmp_path / "bad.npz"
+    np.savez(bad, **arrays)
+    with pytest.raises(LapsimError, match=r"field 'anchors' 'parts' entry 0: 'obj_pos' must be .* unit quaternion"):
+        load(bad)
+
+
+def test_reanchored_path_on_the_demonstrated_frames_is_the_learned_path(models):
+    """Seen from the object frame where the demonstrations had it, an averaged part's path is its average."""
+    from lapsim.geometry import to_matrix
+    from lapsim.learn import load
+    from lapsim.replay.paths import path_parts
+    from lapsim.tasks import get_task
+
+    m = load(models["average"])
+    bundle = path_parts(m, get_task("tissue_division").make_scene(None))
+    part = next(p for p in bundle.parts if p.info.get("frame") is not None)
+    src = next(p for p in m.parts if (p.arm, p.subtask) == (part.arm, part.subtask))
+    e = next(e for e in m.anchors["parts"] if (e["arm"], e["subtask"]) == (part.arm, part.subtask))
+    world = part.local[:, 1] @ to_matrix(np.asarray(e["obj_quat"])).T + np.asarray(e["obj_pos"])
+    np.testing.assert_allclose(world, src.model.average_[:, :3], atol=1e-12)
+    start = part.local[:, 0] @ to_matrix(src.model.average_[0, 3:7]).T + src.model.average_[0, :3]
+    np.testing.assert_allclose(start, src.model.average_[:, :3], atol=1e-12)
+
+
+@pytest.mark.parametrize("method", ["average", "gmr"])
+def test_nominal_model_of_each_method_replays_with_objects_moved_10_mm(models, method):
+    """Learned on nominal demonstrations only; the scene's objects moved by up to 10 mm, the tissue's stiffness
+    and the instruments' start poses varied: the closed loop follows the duct and succeeds."""
+    from lapsim.learn import load
+    from lapsim.replay import make_plan, replay
+    from lapsim.replay.plan import ObjectPlan, Plan
+    from lapsim.replay.perturb import Perturbation, perturbed_scene
+    from lapsim.tasks import get_task
+    from lapsim.tasks.frames import frame_reader
+
+    task = get_task("tissue_division")
+    pert = Perturbation(displacement_m=0.010)
+    seed = 11
+    nominal = frame_reader(task, task.make_scene(None)).pose("duct cut point")[0]
+    moved = frame_reader(task, perturbed_scene(task, seed, pert)).pose("duct cut point")[0]
+    assert np.linalg.norm(moved - nominal) > 0.006  # the cut point really is elsewhere
+    m = load(models[method])
+    assert isinstance(make_plan(m), ObjectPlan)
+    assert isinstance(make_plan(m, closed_loop=False), Plan)  # the open-loop baseline: the method's own plan
+    r = replay(m, task, jitter_seed=seed, perturbation=pert)
+    assert r.success, r.reason
+    assert [e for e in r.events if e["kind"] == "cut"] and r.closed_loop["n_replans"] >= 1
+    assert method in r.plan["description"] and "closed loop" in r.plan["description"]
