@@ -115,3 +115,38 @@ def test_nominal_model_of_each_method_replays_with_objects_moved_10_mm(models, m
     assert r.success, r.reason
     assert [e for e in r.events if e["kind"] == "cut"] and r.closed_loop["n_replans"] >= 1
     assert method in r.plan["description"] and "closed loop" in r.plan["description"]
+
+
+def test_measured_object_turns_are_read_from_the_physics():
+    """The trainer builders turn no body, but the duct's ends move apart: its clip site turns; the report's
+    figure is the angle between the frames' rotation matrices, and the hold point's turn is nil."""
+    from lapsim.geometry import to_matrix
+    from lapsim.replay.perturb import PRESETS, measured_turns, perturbed_scene
+    from lapsim.replay.runner import _object_offsets
+    from lapsim.tasks import get_task
+    from lapsim.tasks.frames import frame_reader
+
+    task = get_task("clip_deployment")
+    scenes = [perturbed_scene(task, s, PRESETS["wide"]) for s in (5, 6)]
+    nominal = frame_reader(task, task.make_scene(None))
+
+    class Result:
+        def __init__(self, objects):
+            self.initial_state = {"objects": objects}
+
+    results = []
+    for scene in scenes:
+        got = _object_offsets(task, scene)
+        now = frame_reader(task, scene)
+        for name in ("duct clip site", "gallbladder hold point"):
+            (p0, q0), (p1, q1) = nominal.pose(name), now.pose(name)
+            R = to_matrix(q0).T @ to_matrix(q1)
+            angle = np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)))
+            assert abs(got[name]["turn_deg"] - angle) < 1e-4
+            assert abs(got[name]["shift_mm"] - 1000.0 * np.linalg.norm(p1 - p0)) < 1e-9
+        assert got["gallbladder hold point"]["turn_deg"] < 1e-6
+        results.append(Result(got))
+    m = measured_turns(results)
+    assert m["frames"]["duct clip site"]["n"] == 2 and "gallbladder hold point" in m["short"]
+    assert m["frames"]["duct clip site"]["max_turn_deg"] == max(r.initial_state["objects"]["duct clip site"]["turn_deg"]
+                                                               for r in results)

@@ -147,8 +147,20 @@ def run_replay(args: argparse.Namespace) -> int:
         extra["baseline"] = {"kind": base_kind, **base.to_dict()}
         print(f"open-loop baseline on the same {base.n} scenes: {base.successes}/{base.n}; closed loop "
               f"{summary.successes}/{summary.n}")
-    for gap in cov["not_covered"]:
-        print(f"perturbation range not covered: {gap}")
+    from lapsim.replay.perturb import measured_turns
+
+    turns = measured_turns(summary.results)
+    extra["perturbation"]["measured"] = turns
+    if turns["frames"]:
+        print(f"objects on the {summary.n} perturbed scenes (from the physics): " + "; ".join(
+            f"{name} moved up to {f['max_shift_mm']:.1f} mm, turned up to {f['max_turn_deg']:.1f} deg (median "
+            f"{f['median_turn_deg']:.1f})" for name, f in turns["frames"].items()))
+        if turns["short"]:
+            print(f"perturbation range not covered: object rotation +-15 deg: {', '.join(turns['short'])} never "
+                  f"turned by 15 deg")
+    else:
+        for gap in cov["not_covered"]:
+            print(f"perturbation range not covered: {gap}")
     if args.out is not None:
         write_report(args.out, nominal, summary, extra=extra)
         print(f"report: {args.out}")

@@ -7,8 +7,11 @@ elsewhere, all drawn from one seed (the same seed, the same scene).
   options): on the trainer the anatomy and the duct's end points move by up to +-10 mm per coordinate; on the
   da Vinci pod and pad the centre moves by up to +-10 mm in x and y and turns about z by up to
   +-``displacement_m / 0.05`` rad (11.5 degrees at 10 mm; the builder's limit: its jitter is at most 10 mm).
-  The builders turn nothing on the trainer. So the +-15 degree turn the issue asks for is **not** covered:
-  :func:`coverage` says so, and the report carries it;
+  The trainer builders turn no body, but the duct's two ends move independently, so the duct's frames (grasp
+  point, cut point, clip site) do turn (measured over 20 scenes: up to 16.5-17.9 deg, median 11-13 deg); the
+  gallbladder hold point does not. :func:`coverage` gives the builders' nominal figure and
+  :func:`measured_turns` what each replayed scene's object frames really did (read from the physics);
+  ``lapsim replay`` prints both, and names the frames that never turned by 15 deg;
 - ``stiffness`` (default 0.30): every tissue tendon's and tissue joint's stiffness (not the robots') scaled
   by one factor in [1 - 0.3, 1 + 0.3];
 - ``start_rad`` / ``start_m`` (defaults 0.05 rad, 5 mm): each instrument's joints (not the jaw) start offset
@@ -26,7 +29,7 @@ import numpy as np
 
 from lapsim.errors import LapsimError
 
-__all__ = ["Perturbation", "PRESETS", "perturbed_scene", "coverage"]
+__all__ = ["Perturbation", "PRESETS", "perturbed_scene", "coverage", "measured_turns"]
 
 _MAX_DISPLACEMENT = {"laptrainer": 0.02, "davinci": 0.01}  # m: the scene builders' limits
 
@@ -72,6 +75,23 @@ def coverage(robot: str, p: Perturbation) -> dict:
             "not_covered": ([] if turn >= 15.0 else
                             [f"object rotation +-15 deg: the {robot} scene builder turns objects by at most "
                              f"{turn:.1f} deg"])}
+
+
+def measured_turns(results, want_deg: float = 15.0) -> dict:
+    """The object shifts and turns the replayed scenes really had (``initial_state["objects"]`` of each
+    :class:`~lapsim.replay.results.ReplayResult`, read from the physics), per object frame: the largest and
+    the median; ``short``: the frames that never turned by ``want_deg`` (the issue's +-15 deg)."""
+    per: dict[str, dict[str, list]] = {}
+    for r in results:
+        for name, v in (r.initial_state.get("objects") or {}).items():
+            d = per.setdefault(name, {"shift_mm": [], "turn_deg": []})
+            d["shift_mm"].append(v["shift_mm"])
+            d["turn_deg"].append(v["turn_deg"])
+    frames = {name: {"n": len(d["turn_deg"]), "max_turn_deg": float(np.max(d["turn_deg"])),
+                     "median_turn_deg": float(np.median(d["turn_deg"])), "max_shift_mm": float(np.max(d["shift_mm"])),
+                     "median_shift_mm": float(np.median(d["shift_mm"]))} for name, d in per.items()}
+    short = [name for name, f in frames.items() if f["max_turn_deg"] < want_deg]
+    return {"frames": frames, "short": short, "want_deg": want_deg}
 
 
 def _rng(seed: int) -> np.random.Generator:

@@ -41,6 +41,33 @@ def _initial_state(scene, arms) -> dict[str, Any]:
     return {"n_prop_bodies": len(ids), "prop_digest": hashlib.sha256(xpos.tobytes()).hexdigest()[:16]}
 
 
+_NOMINAL_FRAMES: dict[str, dict] = {}  # task name -> {frame: (pos, quat)} of its nominal scene (one per process)
+
+
+def _object_offsets(task, scene) -> dict[str, dict[str, float]]:
+    """How far each object frame of the task sits from where the nominal scene has it at the start, read from
+    the physics: ``{frame: {"shift_mm", "turn_deg"}}`` (empty for a task without object frames)."""
+    from lapsim.tasks.frames import frame_reader
+
+    try:
+        now = frame_reader(task, scene)
+        if task.name not in _NOMINAL_FRAMES:
+            nom = frame_reader(task, task.make_scene(None))
+            _NOMINAL_FRAMES[task.name] = {n: nom.pose(n) for n in nom.names}
+        ref = _NOMINAL_FRAMES[task.name]
+        out = {}
+        for name in now.names:
+            if name not in ref:
+                continue
+            p, q = now.pose(name)
+            dot = min(1.0, abs(float(np.dot(q, ref[name][1]))))
+            out[name] = {"shift_mm": float(np.linalg.norm(p - ref[name][0]) * 1000.0),
+                         "turn_deg": float(np.degrees(2.0 * math.acos(dot)))}
+        return out
+    except LapsimError:  # a task that defines no object frames
+        return {}
+
+
 def _event_dict(ev) -> dict[str, Any]:
     return {"time": float(getattr(ev, "time", float("nan"))), "kind": str(getattr(ev, "kind", ev)),
             "arm": str(getattr(ev, "arm", "")), "detail": str(getattr(ev, "detail", ""))}
@@ -94,6 +121,8 @@ def replay(source: Any, task: Any, *, jitter_seed: int | None = None, demoset=No
     initial = _initial_state(scene, scene.arms)
     if pert is not None:
         initial["perturbation"] = pert.to_dict() if jitter_seed is not None else None
+    if jitter_seed is not None:
+        initial["objects"] = _object_offsets(task, scene)
     if isinstance(plan, ObjectPlan):  # learned in the object frames: planned on this scene, closed loop
         runner = ObjectController(task, plan.bundle, scene, settle=settle, record=record, record_every=record_every,
                                   ik_tol_pos=ik_tol_pos, ik_tol_rot=ik_tol_rot, **(closed_loop or {}))
