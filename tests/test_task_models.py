@@ -116,7 +116,7 @@ def test_gmr_bundle_replays_as_the_per_arm_models(learned):
     from lapsim.replay import load_models, make_plan, replay
 
     path, _, singles = learned["gmr"]
-    bundle_plan = make_plan(load_models([path]))
+    bundle_plan = make_plan(load_models([path]), closed_loop=False)  # its open-loop form (the baseline)
     arm_plan = make_plan(load_models([singles[(a, None)] for a in ("left", "right")]))
     _plans_equal(bundle_plan, arm_plan)
     r_bundle, r_arms = replay(bundle_plan, SCENE), replay(arm_plan, SCENE)
@@ -126,7 +126,8 @@ def test_gmr_bundle_replays_as_the_per_arm_models(learned):
 
 def test_average_bundle_through_the_cli_replays_as_the_per_subtask_models(learned, td_dir, tmp_path, capsys):
     """`lapsim learn SET --method average --out m.npz`, then `lapsim replay m.npz --scene S` (no --demos: the
-    bundle carries the set's mean jaw), as the per-subtask models (two arms x seven subtasks) replayed with the set."""
+    bundle carries the set's mean jaw): closed loop, re-anchored on the objects; its open-loop form (the
+    baseline) replays as the per-subtask models (two arms x seven subtasks) replayed with the set."""
     from lapsim.demos import load_set
     from lapsim.replay import load_models, make_plan, replay
 
@@ -136,23 +137,24 @@ def test_average_bundle_through_the_cli_replays_as_the_per_subtask_models(learne
     report = tmp_path / "r.json"
     assert main(["replay", str(model), "--scene", SCENE, "--n", "0", "--out", str(report), "--no-progress"]) == 0
     nominal = json.loads(report.read_text())["nominal"]
-    assert nominal["completed"] and nominal["ik"]["n_failures"] == 0
+    assert nominal["completed"] and nominal["success"], nominal["reason"]
+    assert "average paths re-anchored in the object frames, closed loop" in nominal["plan"]["description"]
 
     _, _, singles = learned["average"]
     ds = load_set(td_dir)
-    bundle_plan = make_plan(load_models([model]))
+    bundle_plan = make_plan(load_models([model]), closed_loop=False)
     parts_plan = make_plan(load_models(list(singles.values())), demoset=ds)
     _plans_equal(bundle_plan, parts_plan)
-    r_parts = replay(parts_plan, SCENE, demoset=ds)
-    assert nominal["success"] == r_parts.success and nominal["reason"] == r_parts.reason
-    assert nominal["control_steps"] == r_parts.control_steps
+    r_bundle, r_parts = replay(bundle_plan, SCENE), replay(parts_plan, SCENE, demoset=ds)
+    assert r_bundle.success == r_parts.success and r_bundle.reason == r_parts.reason
+    assert r_bundle.control_steps == r_parts.control_steps and r_bundle.ik["n_failures"] == 0
 
 
 def test_keypoint_bundle_plays_both_arms_on_one_time_base(learned):
     from lapsim.replay import load_models, make_plan
 
     path, _, singles = learned["keypoints"]
-    plan = make_plan(load_models([path]))
+    plan = make_plan(load_models([path]), closed_loop=False)
     (seg,) = plan.segments
     assert set(seg.pos) == {"left", "right"} and plan.task == TASK and plan.robot == "laptrainer"
     assert np.allclose(np.diff(seg.t), 0.01)
