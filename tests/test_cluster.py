@@ -93,6 +93,18 @@ def test_replay_and_bench_check_the_flag_before_any_work(tmp_path, capsys):
     assert "--workers" in capsys.readouterr().err and not (tmp_path / "s").exists()
 
 
+def test_reproduce_and_export_check_the_flag_before_any_work(tmp_path, capsys):
+    from lapsim.demos import shipped_sets_dir
+
+    for argv in (["reproduce", "hmc-table", "--cluster", "spark"], ["reproduce", "assess", "--cluster", "ray://h"],
+                 ["export", str(shipped_sets_dir() / "pin_transfer"), "--format", "lerobot", "--out",
+                  str(tmp_path / "x"), "--cluster", "spark"]):
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "--cluster" in err[0]
+    assert not (tmp_path / "x").exists()
+
+
 def test_the_engine_is_used_only_inside_its_block():
     from lapsim.cluster import engine_in_use, use_engine
 
@@ -218,6 +230,48 @@ def test_replay_on_the_cluster_returns_the_serial_results_in_seed_order(cluster)
         assert (a.jitter_seed, a.success, a.sim_time, a.control_steps, a.scene_hash) == \
                (b.jitter_seed, b.success, b.sim_time, b.control_steps, b.scene_hash)
         assert a.events == b.events and a.initial_state == b.initial_state
+
+
+def _tree(folder: Path) -> dict[str, str]:
+    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_export_on_the_cluster_gives_the_files_of_a_serial_export(cluster, tmp_path):
+    pytest.importorskip("pyarrow")
+    pytest.importorskip("av")
+    from exportlib import short_set
+
+    src = short_set(tmp_path, n_files=2, samples=5)  # two demonstrations of 0.5 s: ~150 steps each
+    argv = ["export", str(src), "--format", "lerobot", "--video", "32x24", "--quiet"]
+    assert main(argv + ["--out", str(tmp_path / "serial")]) == 0
+    assert main(argv + ["--out", str(tmp_path / "ray"), "--cluster", cluster]) == 0
+    serial = _tree(tmp_path / "serial")
+    assert serial == _tree(tmp_path / "ray")
+    assert {"videos/observation.images.endoscope/chunk-000/file-000.mp4",
+            "videos/observation.images.endoscope/chunk-000/file-001.mp4"} <= set(serial)
+
+
+def test_reproduce_sends_its_jobs_to_the_cluster(cluster, monkeypatch, capsys):
+    """reproduce assess and hmc-table run inside the engine's block: the recorder and hmc-table's
+    performances find it there (engine_in_use) and send their jobs to Ray."""
+    import lapsim.commands.reproduce.assess as assess_mod
+    import lapsim.commands.reproduce.hmc_table as hmc_mod
+    from lapsim.cluster import engine_in_use, task_place
+
+    seen = []
+
+    def fake(args):
+        eng = engine_in_use()
+        seen.append([p["pid"] for p in eng.imap(task_place, [0.0, 0.0])])
+        return 0
+
+    monkeypatch.setattr(assess_mod, "run_assess", fake)
+    monkeypatch.setattr(hmc_mod, "run_hmc", fake)
+    assert main(["reproduce", "assess", "--cluster", cluster]) == 0
+    assert main(["reproduce", "hmc-table", "--cluster", cluster]) == 0
+    assert len(seen) == 2 and all(pid != os.getpid() for pids in seen for pid in pids)
+    assert engine_in_use() is None
 
 
 def test_a_job_error_reaches_the_caller_unchanged(cluster):

@@ -34,3 +34,31 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     e = experiments.add_parser("assess", help=HELP, description=HELP)
     add_assess_arguments(e)
     e.set_defaults(func=run_assess)
+    for name in CLUSTER_EXPERIMENTS:  # their jobs (recordings, performances) are Ray tasks with --cluster
+        _add_cluster(experiments.choices[name])
+
+
+CLUSTER_EXPERIMENTS = ("hmc-table", "assess")
+
+
+def _add_cluster(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--cluster", default=None, metavar="ray|ray://HOST:PORT",
+                   help="run the recordings and performances as Ray tasks: 'ray' starts a local Ray for this "
+                        "command, 'ray://HOST:PORT' uses a running cluster (pip install 'lapsim[ray]'); the same "
+                        "results as without")
+    p.set_defaults(func=_on_cluster(p.get_default("func")))
+
+
+def _on_cluster(func):
+    def run(args: argparse.Namespace) -> int:
+        import contextlib
+
+        from lapsim.cluster import check_cluster, open_cluster, use_engine
+
+        cluster = check_cluster(args.cluster)
+        with contextlib.ExitStack() as stack:
+            if cluster is not None:  # the layers below send their jobs to it (lapsim.cluster.engine_in_use)
+                stack.enter_context(use_engine(stack.enter_context(open_cluster(cluster))))
+            return func(args)
+
+    return run

@@ -340,7 +340,15 @@ def hmc_table(sets: dict[str, str] | None = None, *, protocol: str = "loo", max_
         from tqdm import tqdm
 
         bar = tqdm(total=len(jobs), desc="hmc-table", unit="run")
-    if workers > 1 and len(jobs) > 1:
+    from lapsim.cluster import engine_in_use
+
+    engine = engine_in_use()  # reproduce hmc-table --cluster: one Ray task per performance, results in job order
+    if engine is not None:
+        for r in engine.imap(_fold, [j for _, j in jobs]):
+            results.append(r)
+            if bar is not None:
+                bar.update(1)
+    elif workers > 1 and len(jobs) > 1:
         import multiprocessing as mp
 
         with ProcessPoolExecutor(max_workers=int(workers), mp_context=mp.get_context("spawn")) as ex:
