@@ -29,6 +29,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--plain-render", action="store_true",
                         help="draw without shadows, reflections or multisampling (fast on software OpenGL)")
     parser.add_argument("--max-runs", type=int, default=None, help="close the session after this many saved runs")
+    parser.add_argument("--bindings", metavar="FILE.json", default=None,
+                        help="keyboard bindings and step sizes (JSON: {\"keys\": {action: [key names]}, "
+                             "\"move_step_mm\", \"turn_step_deg\", \"jaw_step\"}; see docs/teleop.md); "
+                             "stored with each run for --replay-input")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -39,6 +43,8 @@ def run(args: argparse.Namespace) -> int:
 
         if args.task:
             raise LapsimError("--replay-input takes the task from RUN.json: give no TASK")
+        if args.bindings:
+            raise LapsimError("--replay-input uses the bindings stored in RUN.json: give no --bindings")
         _, path = replay_input(Path(args.replay_input), Path(args.out))
         print(f"lapsim teleop: replayed {args.replay_input} into {path}")
         return 0
@@ -46,9 +52,14 @@ def run(args: argparse.Namespace) -> int:
         raise LapsimError("give the TASK to perform (or --replay-input RUN.json)")
     if args.max_runs is not None and args.max_runs < 1:
         raise LapsimError(f"--max-runs {args.max_runs}: must be at least 1")
+    bindings = None
+    if args.bindings:
+        from lapsim.teleop.bindings import load_bindings
+
+        bindings = load_bindings(args.bindings)
     from lapsim.teleop.live import run_live
 
     saved = run_live(args.task, Path(args.out), subject=args.subject, device=args.device, seed=args.seed,
-                     scale=args.scale, max_runs=args.max_runs, plain=args.plain_render)
+                     scale=args.scale, max_runs=args.max_runs, plain=args.plain_render, bindings=bindings)
     print(f"lapsim teleop: {len(saved)} run(s) saved into {args.out}")
     return 0

@@ -31,35 +31,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from lapsim.errors import LapsimError
+from lapsim.teleop.bindings import JAW, KEY_CODES, MOTION, Bindings, default_bindings
 
 ACTIONS = ("start", "discard", "save", "switch_arm", "scale_up", "scale_down", "quit")
 
-#: GLFW key codes (the viewer's key callback passes these; presses and auto-repeats, no releases)
-KEY = {"KP_0": 320, "KP_1": 321, "KP_2": 322, "KP_3": 323, "KP_4": 324, "KP_5": 325, "KP_6": 326, "KP_7": 327,
-       "KP_8": 328, "KP_9": 329, "KP_SUBTRACT": 333, "KP_ADD": 334, "INSERT": 260, "RIGHT": 262, "LEFT": 263,
-       "DOWN": 264, "UP": 265, "PAGE_UP": 266, "PAGE_DOWN": 267, "HOME": 268, "END": 269,
-       "F9": 298, "F10": 299, "F11": 300, "F12": 301}
-
-#: keyboard: key -> hand motion direction in the camera frame (x right, y up, z toward the viewer)
-KEY_MOTION = {
-    KEY["KP_6"]: (1, 0, 0), KEY["RIGHT"]: (1, 0, 0), KEY["KP_4"]: (-1, 0, 0), KEY["LEFT"]: (-1, 0, 0),
-    KEY["KP_8"]: (0, 1, 0), KEY["UP"]: (0, 1, 0), KEY["KP_2"]: (0, -1, 0), KEY["DOWN"]: (0, -1, 0),
-    KEY["KP_9"]: (0, 0, -1), KEY["PAGE_UP"]: (0, 0, -1), KEY["KP_3"]: (0, 0, 1), KEY["PAGE_DOWN"]: (0, 0, 1),
-}
-KEY_JAW = {KEY["KP_7"]: 1, KEY["HOME"]: 1, KEY["KP_1"]: -1, KEY["END"]: -1}
-KEY_CLUTCH = (KEY["KP_5"], KEY["INSERT"])
-KEY_ACTION = {KEY["F9"]: "start", KEY["F10"]: "discard", KEY["F12"]: "save", KEY["F11"]: "quit",
-              KEY["KP_0"]: "switch_arm", KEY["KP_ADD"]: "scale_up", KEY["KP_SUBTRACT"]: "scale_down"}
-
-#: one line per binding, for the overlay and --help
-KEY_HELP = (
-    ("move", "KP4/KP6 or Left/Right: x   KP8/KP2 or Up/Down: y   KP9/KP3 or PgUp/PgDn: in/out"),
-    ("jaw", "KP7/Home open   KP1/End close"),
-    ("clutch", "KP5/Insert toggles"),
-    ("arm", "KP0 switches the active arm"),
-    ("scale", "KP+ / KP- (motion scaling)"),
-    ("run", "F9 start   F10 discard   F12 save   F11 quit"),
-)
+#: GLFW key codes by name (the viewer's key callback passes these; presses and auto-repeats, no releases)
+KEY = KEY_CODES
+#: one line per default binding, for the overlay and --help (a bindings file gives its own)
+KEY_HELP = default_bindings().help_rows()
 
 
 @dataclass
@@ -104,12 +83,13 @@ class Device(ABC):
 
 # ------------------------------------------------------------------------------------------- keyboard
 class KeyboardDecoder(Decoder):
-    """Each key press moves the hand ``step`` (m) along its direction; the jaw keys change the opening by
-    ``jaw_step``; the clutch key toggles the clutch (the viewer reports presses only)."""
+    """Each key press acts once through the :class:`~lapsim.teleop.bindings.Bindings`: a motion press moves
+    the hand one step (``move_step_mm``) or turns it one step (``turn_step_deg``); the jaw keys change the
+    opening by ``jaw_step``; the clutch key toggles the clutch (the viewer reports presses only)."""
 
-    def __init__(self, step: float = 0.006, jaw_step: float = 0.25):
-        self.step = float(step)
-        self.jaw_step = float(jaw_step)
+    def __init__(self, bindings: Bindings | None = None):
+        self.bindings = bindings or default_bindings()
+        self.action_of = self.bindings.action_of()
         self.jaw = 0.0
         self.clutch = False
         self.pending: list[dict] = []
@@ -122,18 +102,20 @@ class KeyboardDecoder(Decoder):
         queue_ = self.pending + list(events)
         self.pending = []
         for i, ev in enumerate(queue_):
-            k = ev.get("key")
-            if (k in KEY_CLUTCH or k in KEY_ACTION) and np.any(twist):
+            act = self.action_of.get(ev.get("key"))
+            if act is None:
+                continue
+            if (act == "clutch" or act in ACTIONS) and np.any(twist):
                 self.pending = queue_[i:]
                 break
-            if k in KEY_MOTION:
-                twist[:3] += self.step * np.asarray(KEY_MOTION[k], dtype=float)
-            elif k in KEY_JAW:
-                self.jaw = float(np.clip(self.jaw + self.jaw_step * KEY_JAW[k], 0.0, 1.0))
-            elif k in KEY_CLUTCH:
+            if act in MOTION:
+                twist += self.bindings.twist_of(act)
+            elif act in JAW:
+                self.jaw = float(np.clip(self.jaw + self.bindings.jaw_step * JAW[act], 0.0, 1.0))
+            elif act == "clutch":
                 self.clutch = not self.clutch
-            elif k in KEY_ACTION:
-                buttons.append(KEY_ACTION[k])
+            else:
+                buttons.append(act)
         return DeviceState(twist, self.jaw, self.clutch, tuple(buttons))
 
 
@@ -142,7 +124,9 @@ class KeyboardDevice(Device):
 
     name = "keyboard"
 
-    def __init__(self):
+    def __init__(self, bindings: Bindings | None = None):
+        self.bindings = bindings or default_bindings()
+        self._codes = self.bindings.codes()
         super().__init__()
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
 
@@ -156,12 +140,11 @@ class KeyboardDevice(Device):
                 k = self._queue.get_nowait()
             except queue.Empty:
                 return out
-            if k in KEY_MOTION or k in KEY_JAW or k in KEY_CLUTCH or k in KEY_ACTION:
+            if k in self._codes:
                 out.append({"key": k})
 
-    @classmethod
-    def decoder(cls) -> Decoder:
-        return KeyboardDecoder()
+    def decoder(self) -> Decoder:  # an instance's: its bindings
+        return KeyboardDecoder(self.bindings)
 
 
 # -------------------------------------------------------------------------------------------- gamepad
@@ -314,14 +297,14 @@ MAX_AXES = 32  # axis and button counts a stored snapshot may hold (SDL pads hav
 MAX_BUTTONS = 64
 
 
-def check_event_data(source: str, data: dict, where: str) -> None:
+def check_event_data(source: str, data: dict, where: str, bindings: Bindings | None = None) -> None:
     """Refuse raw event data (from a stored input log) that the ``source`` device's ``poll`` never writes:
-    keyboard ``{"key": a bound key code}``; gamepad and SpaceMouse ``{"axes": [...], "buttons": [...]}``
+    keyboard ``{"key": a key code bound in bindings}``; gamepad and SpaceMouse ``{"axes": [...], "buttons": [...]}``
     with finite deflections in [-1, 1] and button levels 0 or 1."""
     if source == "keyboard":
         k = data.get("key")
-        if set(data) != {"key"} or isinstance(k, bool) or not isinstance(k, int) or not (
-                k in KEY_MOTION or k in KEY_JAW or k in KEY_CLUTCH or k in KEY_ACTION):
+        codes = (bindings or default_bindings()).codes()
+        if set(data) != {"key"} or isinstance(k, bool) or not isinstance(k, int) or k not in codes:
             raise LapsimError(f"{where}.data must be {{\"key\": a bound key code}}, got {str(data)[:80]}")
         return
     if source not in DEVICES:

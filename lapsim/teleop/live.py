@@ -19,7 +19,8 @@ from pathlib import Path
 import mujoco
 
 from lapsim.errors import LapsimError
-from lapsim.teleop.devices import KEY_ACTION, KEY_HELP, KeyboardDevice, device_class
+from lapsim.teleop.bindings import Bindings
+from lapsim.teleop.devices import KeyboardDevice, device_class
 from lapsim.teleop.session import TeleopRun, save_run
 
 FPS = 30.0
@@ -61,9 +62,12 @@ def overlay(run: TeleopRun, recording: bool, runs_saved: int, message: str, crit
     font = mujoco.mjtFontScale.mjFONTSCALE_150
     grid = mujoco.mjtGridPos
     sub = run.task.subtask_names[run.label] if recording else "-"
+    help_rows = run.bindings.help_rows()
+    keys = run.bindings.keys
+    start, switch = "/".join(keys["start"]) or "-", "/".join(keys["switch_arm"]) or "-"
     rows = [("Task", run.task.name), ("Run", (f"recording #{runs_saved + 1}" if recording
-                                             else f"idle ({runs_saved} saved): F9 starts")),
-            ("Arm", f"{run.active} (KP0 switches)"), ("Clutch", "HELD: tool ignores the hand" if run.clutch else "off"),
+                                             else f"idle ({runs_saved} saved): {start} starts")),
+            ("Arm", f"{run.active} ({switch} switches)"), ("Clutch", "HELD: tool ignores the hand" if run.clutch else "off"),
             ("Scale", f"{run.scale:g}:1"), ("Jaw", f"{run.jaw[run.active]:.2f}"),
             ("Subtask", f"{run.label + 1}/{len(run.task.subtasks)} {sub}" if recording else "-"),
             ("Time", f"{run.time:6.1f} s")]
@@ -72,8 +76,8 @@ def overlay(run: TeleopRun, recording: bool, runs_saved: int, message: str, crit
     crit = [("Success criteria", "")] + [(name, "MET" if ok else "not yet") for name, ok in criteria.items()]
     return [(font, grid.mjGRID_TOPLEFT, "\n".join(r[0] for r in rows), "\n".join(r[1] for r in rows)),
             (font, grid.mjGRID_BOTTOMLEFT, "\n".join(c[0] for c in crit), "\n".join(c[1] for c in crit)),
-            (mujoco.mjtFontScale.mjFONTSCALE_100, grid.mjGRID_BOTTOMRIGHT, "\n".join(h[0] for h in KEY_HELP),
-             "\n".join(h[1] for h in KEY_HELP))]
+            (mujoco.mjtFontScale.mjFONTSCALE_100, grid.mjGRID_BOTTOMRIGHT, "\n".join(h[0] for h in help_rows),
+             "\n".join(h[1] for h in help_rows))]
 
 
 def say(text: str) -> None:
@@ -124,14 +128,17 @@ def plain_model(model: mujoco.MjModel) -> mujoco.MjModel:
 
 
 def run_live(task_name: str, out_dir, *, subject: str = "human", device: str = "keyboard", seed: int | None = None,
-             scale: float = 3.0, max_runs: int | None = None, plain: bool = False) -> list[Path]:
-    """Open the viewer and record runs into ``out_dir`` until the window closes (or F11); returns the
-    saved demonstrations' paths."""
-    run = TeleopRun(task_name, seed=seed, subject=subject, device=device, scale=scale)
+             scale: float = 3.0, max_runs: int | None = None, plain: bool = False,
+             bindings: Bindings | None = None) -> list[Path]:
+    """Open the viewer and record runs into ``out_dir`` until the window closes (or the quit key); returns
+    the saved demonstrations' paths. A run in progress when the window closes is saved under a recovery
+    name (``NAME_recovered``), marked ``recovered`` in the manifest, and said so on stdout."""
+    run = TeleopRun(task_name, seed=seed, subject=subject, device=device, scale=scale, bindings=bindings)
     from lapsim.teleop.session import _existing, _set_fields
 
     _existing(Path(out_dir), _set_fields(run))  # refuse a wrong folder before the window opens
-    keyboard = KeyboardDevice()
+    keyboard = KeyboardDevice(run.bindings)
+    action_of = run.bindings.action_of()
     motion = keyboard if device == "keyboard" else device_class(device)()  # a missing library: one line
     try:
         check_display()
@@ -161,7 +168,9 @@ def run_live(task_name: str, out_dir, *, subject: str = "human", device: str = "
     wall0 = time.perf_counter()
     frame_every = max(1, int(round(1.0 / (FPS * run.dt_ctrl))))
     criteria = run.criteria()
-    say(f"window open on {task_name}; keys: F9 start, F10 discard, F12 save, F11 quit")
+    k = {a: "/".join(run.bindings.keys[a]) or "(unbound)" for a in ("start", "discard", "save", "quit")}
+    say(f"window open on {task_name}; keys: {k['start']} start, {k['discard']} discard, {k['save']} save, "
+        f"{k['quit']} quit")
     try:
         while viewer.is_running():
             now = time.perf_counter()
@@ -169,7 +178,7 @@ def run_live(task_name: str, out_dir, *, subject: str = "human", device: str = "
             if motion is not keyboard:
                 raw += [{"source": device, "data": d} for d in motion.poll()]
             if not recording:
-                keys = [KEY_ACTION.get(e["data"].get("key")) for e in raw if e["source"] == "keyboard"]
+                keys = [action_of.get(e["data"].get("key")) for e in raw if e["source"] == "keyboard"]
                 if "quit" in keys:
                     break
                 if "start" in keys:
@@ -217,6 +226,11 @@ def run_live(task_name: str, out_dir, *, subject: str = "human", device: str = "
             lag = wall0 + run.time - time.perf_counter()
             if recording and lag > 0:
                 time.sleep(lag)
+        else:  # the window was closed
+            if recording and run.finished is None:
+                path = _recover(run, out_dir)
+                if path is not None:
+                    saved.append(path)
     finally:
         texts.stop()
         viewer.close()
@@ -225,6 +239,26 @@ def run_live(task_name: str, out_dir, *, subject: str = "human", device: str = "
         if motion is not keyboard:
             motion.close()
     return saved
+
+
+def _recover(run: TeleopRun, out_dir) -> Path | None:
+    """The run in progress when the window closed, saved as ``NAME_recovered`` (said on stdout)."""
+    from lapsim.teleop.session import _existing, _set_fields
+
+    if run.tick_index == 0:
+        say("the window closed before the run's first step: nothing to keep")
+        return None
+    run.finished = "closed"
+    try:
+        files = _existing(Path(out_dir), _set_fields(run))
+        index = 1 + max([int(f.get("index", -1)) for f in files], default=-1)
+        path = save_run(run, out_dir, name=f"{run.task.name}_teleop_{index:04d}_recovered", index=index)
+    except LapsimError as exc:
+        say(f"the window closed during a run ({run.time:.1f} s), which could not be kept: {exc}")
+        return None
+    say(f"the window closed during a run: kept it as {path} ({run.time:.1f} s; marked 'recovered' in the "
+        f"set's manifest)")
+    return path
 
 
 def _show(viewer, texts: _Overlay, run: TeleopRun, recording: bool, runs_saved: int, message: str,

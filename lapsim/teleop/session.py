@@ -34,11 +34,13 @@ from lapsim.sim.kinematics import ArmIK
 from lapsim.sim.robots import JAW_JOINTS
 from lapsim.tasks import get_task
 from lapsim.tasks.base import Sampler
+from lapsim.teleop.bindings import Bindings, bindings_from, default_bindings
 from lapsim.teleop.devices import DeviceState, KeyboardDecoder, check_event_data, device_class
 from lapsim.teleop.labels import SubtaskDetector
 
 INPUT_FORMAT = "lapsim-teleop-input"
 INPUT_VERSION = 1
+ENDS = ("save", "closed")  # how a stored run ended: saved with its key, or recovered when the window closed
 DEFAULT_SCALE = 3.0
 SCALES = (1.0, 1.5, 2.0, 3.0, 4.0, 5.0, 8.0, 10.0)
 MIN_SAMPLES = 3
@@ -84,8 +86,9 @@ class TeleopRun:
     """One task scene driven by input events, tick by tick (see the module's docstring)."""
 
     def __init__(self, task_name: str, *, seed: int | None = None, subject: str = "human",
-                 device: str = "keyboard", scale: float = DEFAULT_SCALE):
+                 device: str = "keyboard", scale: float = DEFAULT_SCALE, bindings: Bindings | None = None):
         self.task = get_task(task_name)
+        self.bindings = bindings or default_bindings()
         self.subject = check_subject(subject)
         device_class(device)  # checks the name
         self.device = device
@@ -125,7 +128,7 @@ class TeleopRun:
         self.scale = self.initial_scale
         self.clutch = False
         self.log: list[dict] = []
-        self.decoders = {"keyboard": KeyboardDecoder()}
+        self.decoders = {"keyboard": KeyboardDecoder(self.bindings)}
         if self.device != "keyboard":
             self.decoders[self.device] = device_class(self.device).decoder()
         self._dev_jaw = {k: 0.0 for k in self.decoders}
@@ -259,7 +262,7 @@ class TeleopRun:
         return {"format": INPUT_FORMAT, "version": INPUT_VERSION, "task": self.task.name, "seed": self.seed,
                 "subject": self.subject, "device": self.device, "scale": self.initial_scale, "name": name,
                 "index": int(index), "control_dt": self.dt_ctrl, "ticks": self.tick_index,
-                "end": self.finished, "events": list(self.log)}
+                "end": self.finished, "events": list(self.log), "bindings": self.bindings.to_json()}
 
 
 # ---------------------------------------------------------------------------------------------- the set
@@ -317,6 +320,8 @@ def save_run(run: TeleopRun, out_dir, *, name: str | None = None, index: int | N
     payload = npz_bytes(demo_to_arrays(demo, fields["joint_names"], fields["arms"]))
     entry = {"name": f"{name}.npz", "index": int(index), "subject": run.subject, "seed": run.seed,
              "success": bool(demo.success), "n_samples": len(demo), "input": f"{name}.input.json"}
+    if run.finished == "closed":  # the window closed during the run: kept, and marked
+        entry["recovered"] = True
     manifest = build_manifest(**fields, files=[*files, entry],
                               extra={"complete": True, "teleop": {"runs": len(files) + 1}})
     out.mkdir(exist_ok=True)
@@ -350,8 +355,12 @@ def load_input(path) -> dict:
                       ("ticks", int), ("end", str), ("events", list), ("scale", (int, float))):
         _field(rec, key, kind, where)
     _field(rec, "seed", int, where, allow_none=True)
-    if rec["end"] != "save":
-        raise LapsimError(f"{where}: field 'end' is {rec['end']!r}; only saved runs can be replayed")
+    if rec["end"] not in ENDS:
+        raise LapsimError(f"{where}: field 'end' is {rec['end']!r}; only saved runs ('save') and runs recovered "
+                          f"when the window closed ('closed') can be replayed")
+    # the keys the run was recorded with (a log without them: the default bindings)
+    rec["bindings"] = bindings_from(rec["bindings"], f"{where}: field 'bindings'") if "bindings" in rec \
+        else default_bindings()
     if not re.fullmatch(r"[A-Za-z0-9_.\-]{1,150}", rec["name"]) or rec["index"] < 0 or rec["ticks"] < 0:
         raise LapsimError(f"{where}: field 'name', 'index' or 'ticks' is malformed")
     last = -1
@@ -360,7 +369,7 @@ def load_input(path) -> dict:
         if not isinstance(ev, dict):
             raise LapsimError(f"{w} must be an object")
         tick = _field(ev, "tick", int, w)
-        check_event_data(_field(ev, "source", str, w), _field(ev, "data", dict, w), w)
+        check_event_data(_field(ev, "source", str, w), _field(ev, "data", dict, w), w, rec["bindings"])
         if tick < last or tick > rec["ticks"]:
             raise LapsimError(f"{w}.tick {tick} is out of order or past the run's {rec['ticks']} ticks")
         last = tick
@@ -373,7 +382,7 @@ def replay_input(path, out_dir=None) -> tuple[TeleopRun, Path | None]:
     where = str(path)
     try:
         run = TeleopRun(rec["task"], seed=rec["seed"], subject=rec["subject"], device=rec["device"],
-                        scale=rec["scale"])
+                        scale=rec["scale"], bindings=rec["bindings"])
     except LapsimError as exc:
         raise LapsimError(f"{where}: {exc}") from None
     if rec["ticks"] * run.dt_ctrl > MAX_RUN_SECONDS:
@@ -381,7 +390,11 @@ def replay_input(path, out_dir=None) -> tuple[TeleopRun, Path | None]:
                           f"lasts at most {MAX_RUN_SECONDS:g} s")
     events = rec["events"]
     i = 0
+    closed = rec["end"] == "closed"  # recovered: the window closed after the last tick, no save event
     while run.finished is None:
+        if closed and run.tick_index == rec["ticks"]:
+            run.finished = "closed"
+            break
         if run.tick_index > rec["ticks"]:
             raise LapsimError(f"{where}: the events never save the run within its {rec['ticks']} ticks")
         now = []
@@ -389,8 +402,8 @@ def replay_input(path, out_dir=None) -> tuple[TeleopRun, Path | None]:
             now.append(events[i])
             i += 1
         run.tick(now)
-    if run.finished != "save" or run.tick_index != rec["ticks"]:
+    if run.finished != rec["end"] or run.tick_index != rec["ticks"]:
         raise LapsimError(f"{where}: the events end the run with {run.finished!r} at tick {run.tick_index}, "
-                          f"not with 'save' at tick {rec['ticks']}")
+                          f"not with {rec['end']!r} at tick {rec['ticks']}")
     path_out = None if out_dir is None else save_run(run, out_dir, name=rec["name"], index=rec["index"])
     return run, path_out
