@@ -140,3 +140,27 @@ def test_bad_window_and_path():
         dtw.warping_path(np.zeros(3), np.zeros(3), window=-1)
     with pytest.raises(LapsimError):
         dtw.warp_onto(np.array([[0, 0], [2, 1]]), np.zeros(2), 3)
+
+
+def test_barycentre_cost_never_rises_and_finds_the_warped_curve():
+    from lapsim.learn.dtw import barycentre, path_cost
+
+    rng = np.random.default_rng(4)
+    s = np.linspace(0.0, 1.0, 400)
+    base = np.stack([np.sin(2 * np.pi * s), np.cos(3 * np.pi * s)], axis=1)
+    curves = []
+    for _ in range(5):  # monotone time warps of one curve, no noise: that curve has DTW cost ~0 to all of them
+        w = np.cumsum(np.exp(0.5 * np.sin(2 * np.pi * (s + rng.uniform())) + 0.3 * rng.normal(size=s.size)))
+        w = (w - w[0]) / (w[-1] - w[0])
+        curves.append(np.stack([np.interp(w, s, base[:, k]) for k in range(2)], axis=1))
+    init = np.mean(curves, axis=0)  # the linear-time mean blurs the warps
+    b, paths, history, converged = barycentre(curves, init, max_iter=60, tol=1e-6)
+    assert np.all(np.diff(history) <= 1e-12 * history[0])
+    assert history[-1] < 0.1 * history[0]
+    # converged (tol 1e-6), the paths are stable: the barycentre is the mean under its own paths, and a
+    # perturbation costs more with them held
+    held = sum(path_cost(p, b, c) for p, c in zip(paths, curves))
+    assert held == pytest.approx(min(history), rel=1e-9)
+    for _ in range(3):
+        bp = b + 1e-3 * rng.normal(size=b.shape)
+        assert sum(path_cost(p, bp, c) for p, c in zip(paths, curves)) > held

@@ -69,6 +69,17 @@ def test_curve_average_beats_the_naive_mean(D, M, N, seed, extra):
     _check_beats_everything(a.average_, s)
 
 
+@pytest.mark.parametrize("D,M,N,seed,extra", [x for x in SETS if x[0] == 3] + [(3, 10, 400, 2, {})])
+def test_curve_average_user_defaults_beat_the_naive_mean(D, M, N, seed, extra):
+    from lapsim.learn.averaging import USER_DEFAULTS
+
+    s = _set(D, M, N, seed, extra)
+    a = CurveAverager(rate=s.rate, **USER_DEFAULTS).fit(s.demos)
+    _check_beats_everything(a.average_, s)
+    assert a.converged_ and len(a.refine_history_) >= 2  # the refinement's stopping rule was reached
+    assert np.all(np.diff(a.refine_history_) <= 0.0)
+
+
 def test_the_papers_pipelines_lose_where_the_options_win():
     # short, fast set: the paper's smoothing p = 0.975 (t in seconds) smooths over its turns; GMR's K from mean
     # shift and Eq. 9 after a truncated PCA (12-D) lose to the naive mean on the 12-D set

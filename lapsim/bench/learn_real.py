@@ -178,20 +178,23 @@ def score_user_path(csvs: list[Path], mapping: Path, work: Path, pos_columns: di
         rep = json.loads((work / f"{name}.report.json").read_text())
         outs = rep["outputs"]["trajectory_csv"]
         outs = outs if isinstance(outs, list) else [outs]
-        rel, best = [], []
+        rel, best, scored = [], [], []
         for arm, ds in demos.items():
             path = next((Path(o) for o in outs if len(outs) == 1 or Path(o).stem.endswith(f"_{arm}")), None)
             if path is None:
                 raise LapsimError(f"{rep['outputs']}: no trajectory CSV for arm {arm!r}")
             header, traj = _read_csv(path)
+            if f"{arm}/tip_x" not in header:  # --method average --subtask 0: the first arm only
+                continue
             traj = traj[:, [header.index(f"{arm}/tip_{c}") for c in "xyz"]]
             sc = generalization_scores(traj, ds)
             rel.append(sc["relative"])
+            scored.append(arm)
             best.append(sc["best_demo_dtw_rmse"] / sc["naive_dtw_rmse"])
         r, b = float(np.mean(rel)), float(np.mean(best))
         rows.append({"method": name, "seconds": round(seconds, 2), "relative": round(r, 4),
                      "best_demo": round(b, 4), "beats_best": bool(r < b), "ok": bool(r <= 0.95 and r < b),
-                     "n": len(csvs), "arms": {a: round(x, 4) for a, x in zip(demos, rel)}})
+                     "n": len(csvs), "arms": {a: round(x, 4) for a, x in zip(scored, rel)}})
     return rows
 
 

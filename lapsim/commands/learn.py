@@ -608,14 +608,14 @@ def _first_automatable(ds) -> int:
 
 def _learn_average(ds, k, *, arm, space, primitives, pca, seed, timings, want_figures, params):
     from lapsim.learn.adapters import curves_from_demos
-    from lapsim.learn.averaging import CurveAverager
+    from lapsim.learn.averaging import USER_DEFAULTS, CurveAverager
     from lapsim.learn.kp_metrics import cumulative_rmse
 
     k = _first_automatable(ds) if k is None else k
     arm = arm or ds.arms[0]
     curves = curves_from_demos(ds, k, arm)
     t0 = time.perf_counter()
-    model = _with_params(CurveAverager(rate=ds.rate, subtask=k, arm=arm), params).fit(curves)
+    model = _with_params(CurveAverager(rate=ds.rate, subtask=k, arm=arm, **USER_DEFAULTS), params).fit(curves)
     timings["fit"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     avg = np.asarray(model.average_)
@@ -625,6 +625,7 @@ def _learn_average(ds, k, *, arm, space, primitives, pca, seed, timings, want_fi
     extra = {"arm": arm, "subtask_averaged": {"index": k, "name": ds.subtasks[k]}, "columns": names,
              "n_curves": model.n_curves_, "lengths": model.lengths_, "length": model.length_,
              "n_iter": model.n_iter_, "converged": model.converged_, "limit_cycle": model.limit_cycle_,
+             "refine": model.refine, "refine_steps": max(len(model.refine_history_) - 1, 0),
              "cumulative_rmse": {"generalized": cum["generalized"], "demos": cum["demos"], "unit": "mm (positions)",
                                  "align": "linear",
                                  "generalized_below_every_demo": bool(cum["generalized"] < min(cum["demos"]))}}

@@ -12,8 +12,8 @@ import numpy as np
 from lapsim.errors import LapsimError
 from lapsim import geometry as quat
 from lapsim.learn.adapters import curves_from_demos
-from lapsim.learn.base import Estimator, arm, integer, real
-from lapsim.learn.dtw import warping_path
+from lapsim.learn.base import Estimator, arm, integer, options, real
+from lapsim.learn.dtw import barycentre, warping_path
 
 __all__ = [
     "CurveAverager",
@@ -25,6 +25,10 @@ __all__ = [
 ]
 
 MODEL_KIND = "curve_average"
+# what ``lapsim learn --method average`` fits on a user's demonstrations unless told otherwise
+# (docs/learn/defaults.md): the paper's Wang-Gasser average, then refined by DTW barycentre averaging; the class
+# default stays the paper's
+USER_DEFAULTS = {"refine": "dba"}
 
 
 # --------------------------------------------------------------------------------------------- input checks
@@ -251,6 +255,13 @@ class CurveAverager(Estimator):
         interpolated back to the full length (the average is always taken from the full curves); None: the
         full length.
     window : a DTW band in samples (see :func:`lapsim.learn.dtw.warping_path`); replaces ``band`` when set.
+    refine : "none" (the paper's average) or "dba": the Wang-Gasser average is the start of DTW barycentre
+        averaging (:func:`lapsim.learn.dtw.barycentre`) on the curves resampled to at most ``align_samples``
+        samples, with the same ``max_iter``/``tol`` stopping rule on its summed DTW cost (which never rises);
+        the barycentre is resampled to the average's length and the orientations are carried along its mean
+        matched indices.
+    refine_tol : the refinement's stopping rule: stop when a step lowers the summed DTW cost by less than this
+        fraction (at most ``max_iter`` steps).
     rate : sampling rate (Hz) of the curves; only used for the time column ``t_`` (``fit_demoset``: the set's
         rate when None).
     subtask, arm : which subtask and arm (name, index, or None: the only arm) ``fit_demoset`` averages.
@@ -271,6 +282,7 @@ class CurveAverager(Estimator):
         "max_iter": integer(1), "tol": real(0.0), "band": real(0.0, 1.0, lo_open=True, none=True),
         "align_samples": integer(10, none=True), "window": integer(1, none=True),
         "rate": real(0.0, lo_open=True, none=True), "subtask": integer(0, none=True), "arm": arm(none=True),
+        "refine": options("none", "dba"), "refine_tol": real(0.0),
     }
     _fitted_arrays = {"average": "average_", "normalized": "normalized_", "reference_init": "reference_init_"}
     _fitted_meta = {"n_iter": "n_iter_", "best_iter": "best_iter_", "converged": "converged_",
@@ -279,7 +291,10 @@ class CurveAverager(Estimator):
 
     def __init__(self, max_iter: int = 30, tol: float = 1e-3, band: float | None = 0.25,
                  align_samples: int | None = 1000, window: int | None = None, rate: float | None = None,
-                 subtask: int | None = None, arm: int | str | None = None):
+                 subtask: int | None = None, arm: int | str | None = None, refine: str = "none",
+                 refine_tol: float = 2e-3):
+        self.refine = refine
+        self.refine_tol = refine_tol
         self.max_iter = max_iter
         self.tol = tol
         self.band = band
@@ -348,6 +363,11 @@ class CurveAverager(Estimator):
         # functions); return the evaluated average of lowest cost, or the only average there is
         best = 1 + int(np.argmin(costs[1:])) if len(costs) >= 2 else 1
         reference, shifts = iterates[best]
+        self.refine_history_: list[float] = []
+        if self.refine == "dba":
+            reference, shifts, refined = self._refine(reference, positions)
+            n_iter += len(self.refine_history_) - 1
+            converged = converged and refined
         if data[0].shape[1] == 7:
             reference = np.concatenate([reference, carry_orientations(data, shifts)], axis=1)
         self.average_ = reference
@@ -366,6 +386,26 @@ class CurveAverager(Estimator):
         self.n_features_in_ = int(reference.shape[1])
         return self
 
+    def _refine(self, reference: np.ndarray, positions: list[np.ndarray]):
+        """DTW barycentre averaging started at the Wang-Gasser ``reference``; (positions (tau, 3), shift
+        functions, converged)."""
+        tau = reference.shape[0]
+        na = tau if not self.align_samples else min(tau, int(self.align_samples))
+        curves = [_resampled(p, min(p.shape[0], na)) for p in positions]
+        window = self.window
+        if window is None and self.band is not None:
+            window = max(2, int(np.ceil(self.band * na)))
+        bary, paths, history, ok = barycentre(curves, _resampled(reference, na), max_iter=int(self.max_iter),
+                                              tol=float(self.refine_tol), window=window)
+        self.refine_history_ = history
+        grid = np.linspace(0.0, na - 1.0, tau)
+        shifts = []
+        for p, c, full in zip(paths, curves, positions):
+            h = np.bincount(p[:, 0], weights=p[:, 1].astype(np.float64), minlength=na) / np.bincount(p[:, 0], minlength=na)
+            h *= (full.shape[0] - 1.0) / max(c.shape[0] - 1.0, 1.0)
+            shifts.append(np.interp(grid, np.arange(na, dtype=np.float64), h))
+        return _resampled(bary, tau), shifts, ok
+
     def execute(self, T_in, R_in=None, R_ta=None, T_ta=None) -> np.ndarray:
         """:func:`execute_relative` of this model's ``normalized_``."""
         self._check_fitted()
@@ -373,6 +413,7 @@ class CurveAverager(Estimator):
 
     # -- persistence
     def _restore(self) -> None:
+        self.refine_history_ = []  # not stored
         self.history_ = [float("inf") if h is None else float(h) for h in self.history_]
         self.average_ = np.asarray(self.average_, dtype=np.float64)
         self.normalized_ = np.asarray(self.normalized_, dtype=np.float64)

@@ -27,7 +27,7 @@ except ImportError:  # pragma: no cover - exercised only without dtaidistance
     _dtai_dtw = None
     HAVE_DTAIDISTANCE = False
 
-__all__ = ["warping_path", "dtw_cost", "warp_onto", "path_cost", "HAVE_DTAIDISTANCE"]
+__all__ = ["warping_path", "dtw_cost", "warp_onto", "path_cost", "barycentre", "HAVE_DTAIDISTANCE"]
 
 
 def _as_series(a, name: str) -> np.ndarray:
@@ -177,3 +177,42 @@ def warp_onto(path, y, n: int) -> np.ndarray:
     for k in range(ya.shape[1]):
         out[:, k] = np.bincount(p[:, 0], weights=matched[:, k], minlength=n)
     return out / counts[:, None]
+
+
+def barycentre(curves, init, *, max_iter: int = 50, tol: float = 1e-4, window: int | None = None):
+    """DTW barycentre averaging (Petitjean et al. 2011): ``(barycentre (n, d), paths, history, converged)``.
+
+    Starting from ``init`` (n, d), every step aligns each curve to the barycentre by DTW and replaces
+    barycentre sample ``i`` by the mean of all curve samples matched to it (pooled over the curves). With the
+    paths held, that mean minimises the summed DTW cost; re-aligning can only lower it again, so the cost
+    ``sum_k DTW(barycentre, curve_k)`` never rises (``history``, one entry per alignment). The stopping rule:
+    stop when a step lowers that cost by less than the fraction ``tol`` (``converged=True``), or after
+    ``max_iter`` steps. Returns the barycentre of lowest cost and its paths (``(i_bary, j_curve)`` each).
+    """
+    X = [_as_series(c, f"curve {k}") for k, c in enumerate(curves)]
+    b = _as_series(init, "init").copy()
+    if len(X) == 0 or any(x.shape[1] != b.shape[1] for x in X):
+        raise LapsimError("barycentre: needs curves with the dimension of init")
+    n = b.shape[0]
+    history: list[float] = []
+    best = (np.inf, b, None)
+    converged = False
+    for _ in range(int(max_iter) + 1):
+        paths = [warping_path(b, x, window=window) for x in X]
+        cost = float(sum(path_cost(p, b, x) for p, x in zip(paths, X)))
+        history.append(cost)
+        if cost < best[0]:
+            best = (cost, b, paths)
+        if len(history) >= 2 and history[-2] - cost < tol * history[-2]:
+            converged = True
+            break
+        if len(history) > int(max_iter):
+            break
+        sums = np.zeros_like(b)
+        counts = np.zeros(n)
+        for p, x in zip(paths, X):
+            counts += np.bincount(p[:, 0], minlength=n)
+            for k in range(b.shape[1]):
+                sums[:, k] += np.bincount(p[:, 0], weights=x[p[:, 1], k], minlength=n)
+        b = sums / counts[:, None]
+    return best[1], best[2], history, converged
