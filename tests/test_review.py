@@ -375,3 +375,23 @@ def test_an_episode_name_with_spaces_and_slashes_is_one_entity_part(tmp_path):
     assert ents["/plots/joints/left/replay\\ tissue\\/division"]["Scalars:scalars"] == 2
     assert not any(e.startswith("/plots/joints/left/replay") and e.endswith("/division") and "\\/" not in e
                    for e in ents)
+
+
+def test_episode_subtask_plot_holds_each_subtasks_index(tmp_path):
+    """A frame's subtask (a name, or an index) is plotted as its index in the task's subtask names; a name that
+    is not one of them comes after them, in order of first appearance."""
+    sc = load_scene(SCENE)
+    names = ["Approach", "Grasp", "Cut"]
+    seq = ["Approach", "Approach", "Cut", "Grasp", 1, "off the list", "Cut"]
+    frames = [{"time": 0.01 * k, "qpos": sc.data.qpos.copy(), "subtask": s} for k, s in enumerate(seq)]
+    out = tmp_path / "subtasks.rrd"
+    with ReviewRecording(out, verify=True) as r:
+        log_episode(r.rec, sc, frames, name="ep", subtasks=names)
+    assert [row[0] for row in scalar_rows(out, "/plots/subtask/ep")] == [0, 0, 2, 1, 1, 3, 2]
+    ents = rrd_entities(out)
+    assert ents["/log/subtasks"]["TextLog:text"] == 6  # one line per change
+    # frames without a subtask: no subtask plot at all
+    out2 = tmp_path / "none.rrd"
+    with ReviewRecording(out2) as r:
+        log_episode(r.rec, sc, [{"time": 0.0}, {"time": 0.01}], name="ep")
+    assert not any(e.startswith("/plots/subtask") for e in rrd_entities(out2))

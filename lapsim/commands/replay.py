@@ -21,20 +21,12 @@ __all__ = ["add_replay_arguments", "run_replay", "write_rrd", "format_table", "w
 
 
 def write_rrd(path: str | os.PathLike, result: ReplayResult, name: str = "replay") -> Path:
-    """A Rerun recording of a replay run with ``record=True`` (its frames, the scene, tips and events)."""
-    from lapsim.review import Layout, ReviewRecording, default_blueprint, log_episode
-    from lapsim.review.object_paths import log_object_paths
+    """A Rerun recording of a replay run with ``record=True``: the endoscope view, the scene, the planned and
+    executed tip paths, the joint, tip and subtask plots and the events
+    (:func:`lapsim.review.replay_rrd.write_replay_rrd`)."""
+    from lapsim.review.replay_rrd import write_replay_rrd
 
-    if result.frames is None or result.scene_obj is None:
-        raise LapsimError("replay: the result holds no frames; replay with record=True to write a recording")
-    with ReviewRecording(path, name=f"lapsim replay {result.task}") as rec:
-        log_episode(rec.rec, result.scene_obj, result.frames, name=name)
-        paths = result.planned is not None
-        if paths:
-            log_object_paths(rec.rec, result.planned["planned"], result.planned["executed"])
-        rec.blueprint = default_blueprint(Layout(arms=list(result.scene_obj.arms), subtask=True, object_paths=paths,
-                                                 title=f"lapsim replay {result.task}"))
-    return Path(path)
+    return write_replay_rrd(path, result, name=name)
 
 
 def _baseline(plan, models, demoset, kw: dict):

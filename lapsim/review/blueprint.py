@@ -2,12 +2,13 @@
 
 ::
 
-    +--------------------------------+-----------------------------+
-    | 3-D view (world)               | joints {arm}   | joints ... |
-    |                                | tip {arm}      | tip ...    |
-    +----------------+---------------+ theta / mode / subtask      |
-    | endoscope      | text log      |                             |
-    +----------------+---------------+-----------------------------+
+    +---------------------------+-------------------+------------+
+    | 3-D view (world)          | object-frame      | endoscope  |
+    |                           | tip paths         |            |
+    +--------------+------------+-------+-----------+------------+
+    | joints {arm} | joints ... | theta / mode /    | text log   |
+    | tip {arm}    | tip ...    | subtask           |            |
+    +--------------+------------+-------------------+------------+
 
 Views are only made for what the recording holds (``Layout`` says what that is).
 """
@@ -50,47 +51,52 @@ def default_blueprint(layout: Layout):
     import rerun as rr
     import rerun.blueprint as rrb
 
-    left = []
+    top = []
     if layout.scene:
         contents = ["+ /world/**"]
         if layout.visible_replay is not None:
             shown = rr.escape_entity_path_part(layout.visible_replay)
             contents += ["- /world/replay/**", f"+ /world/replay/{shown}/**"]
         contents += [f"- /{h.strip('/')}/**" for h in layout.hidden]
-        view = rrb.Spatial3DView(origin="/world", contents=contents, name="scene (world frame, m)")
+        top.append((rrb.Spatial3DView(origin="/world", contents=contents, name="scene (world frame, m)"), 3))
         if layout.object_paths:
-            view = rrb.Horizontal(view, rrb.Spatial3DView(
-                origin="/objects", name="tip paths in the object frames (m): planned thin, executed thick"),
-                column_shares=[3, 2])
-        left.append(view)
-    bottom = []
+            top.append((rrb.Spatial3DView(
+                origin="/objects", name="tip paths in the object frames (m): planned thin, executed thick"), 2))
     if layout.camera is not None:
-        bottom.append(rrb.Spatial2DView(origin=f"/{layout.camera.strip('/')}", name="endoscope"))
-    bottom.append(rrb.TextLogView(origin="/log", name="subtasks and events"))
-    left.append(rrb.Horizontal(*bottom) if len(bottom) > 1 else bottom[0])
+        top.append((rrb.Spatial2DView(origin=f"/{layout.camera.strip('/')}", name="endoscope"), 2))
 
     plots = []
     for arm in layout.arms:
         if layout.joints:
             plots.append(rrb.TimeSeriesView(origin=f"/plots/joints/{arm}", name=f"joints {arm} (rad, m)"))
-    for arm in layout.arms:
-        if layout.tips:
-            plots.append(rrb.TimeSeriesView(origin=f"/plots/tip/{arm}", name=f"tool tip {arm} (task frame, m)"))
     if layout.theta:
         plots.append(rrb.TimeSeriesView(origin="/plots/theta", name="completion theta_t"))
     if layout.mode:
         plots.append(rrb.TimeSeriesView(origin="/plots/mode", name="mode (0 manual, 1 automatic)"))
     if layout.subtask:
         plots.append(rrb.TimeSeriesView(origin="/plots/subtask", name="subtask index"))
+    for arm in layout.arms:
+        if layout.tips:
+            plots.append(rrb.TimeSeriesView(origin=f"/plots/tip/{arm}", name=f"tool tip {arm} (task frame, m)"))
     for origin, title in layout.extra_plots:
         plots.append(rrb.TimeSeriesView(origin=f"/{origin.strip('/')}", name=title))
+    log = rrb.TextLogView(origin="/log", name="subtasks and events")
 
-    left_col = rrb.Vertical(*left, row_shares=[3, 1][: len(left)]) if len(left) > 1 else left[0]
+    # the spatial views side by side on top (the scene widest), the plots below in at most two rows (wide and
+    # short, as time series read best) with the event log at their right
+    rows, shares = [], []
+    if top:
+        rows.append(top[0][0] if len(top) == 1 else
+                    rrb.Horizontal(*[v for v, _ in top], column_shares=[w for _, w in top]))
+        shares.append(3)
     if plots:
-        columns = 2 if len(plots) > 2 else 1
-        root = rrb.Horizontal(left_col, rrb.Grid(*plots, grid_columns=columns), column_shares=[3, 2])
+        columns = min(4, max(1, -(-len(plots) // 2)))
+        rows.append(rrb.Horizontal(rrb.Grid(*plots, grid_columns=columns), log, column_shares=[5, 1]))
+        shares.append(2)
     else:
-        root = left_col
+        rows.append(log)
+        shares.append(1)
+    root = rrb.Vertical(*rows, row_shares=shares) if len(rows) > 1 else rows[0]
     # the reviewer's screen goes to the views: the blueprint tree and the selection panel start collapsed
     # (one click on their toggles opens them), the time panel open on the simulated time
     return rrb.Blueprint(root, rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"),

@@ -446,8 +446,20 @@ def _frame_array(frame: Mapping, key: str, shape: tuple, i: int) -> np.ndarray:
     return a
 
 
+def _subtask_index(value: Any, subtasks: Sequence[str], seen: dict) -> float:
+    """The plotted index of a frame's ``subtask``: an integer as it is, a name its place in ``subtasks`` (or,
+    a name not there, its order of first appearance after them)."""
+    if isinstance(value, (int, np.integer)) and not isinstance(value, bool):
+        return float(value)
+    key = str(value)
+    if key in subtasks:
+        return float(list(subtasks).index(key))
+    return float(seen.setdefault(key, len(subtasks) + len(seen)))
+
+
 def log_episode(rec, scene, frames: Sequence[Mapping[str, Any]], *, name: str = "episode", camera: bool = False,
-                camera_every: int = 10, root: str = "world/scene", log_static: bool = True) -> SceneLogger:
+                camera_every: int = 10, root: str = "world/scene", log_static: bool = True,
+                subtasks: Sequence[str] = ()) -> SceneLogger:
     """Log an episode (a replay, an environment rollout) frame by frame; returns the :class:`SceneLogger`.
 
     Each frame is a dict; every key is optional:
@@ -462,8 +474,10 @@ def log_episode(rec, scene, frames: Sequence[Mapping[str, Any]], *, name: str = 
       (a dict name -> number, plotted under ``plots/{name}``).
 
     Joint positions and tool tips (task frame) are plotted per arm under ``plots/joints/{arm}/{name}`` and
-    ``plots/tip/{arm}/{name}``, theta under ``plots/theta/{name}``, the mode under ``plots/mode/{name}``;
-    subtasks, mode changes and events go to the text logs ``log/subtasks`` and ``log/events``.
+    ``plots/tip/{arm}/{name}``, theta under ``plots/theta/{name}``, the mode under ``plots/mode/{name}``, the
+    subtask index under ``plots/subtask/{name}`` (a name is its index in ``subtasks``, the task's subtask names);
+    subtasks, mode changes and events go to the text logs ``log/subtasks`` and ``log/events``. ``camera``: the
+    ``endoscope`` camera's image every ``camera_every`` frames, under ``camera/endoscope``.
     """
     rr = _rr()
     if isinstance(frames, Mapping) or isinstance(frames, (str, bytes)):
@@ -472,14 +486,28 @@ def log_episode(rec, scene, frames: Sequence[Mapping[str, Any]], *, name: str = 
     name = rr.escape_entity_path_part(str(name))  # one entity-path part, whatever the caller's name holds
     m, d = scene.model, scene.data
     logger = SceneLogger(rec, scene, root=root, camera="endoscope" if camera else None, camera_every=camera_every)
+    subtasks = [str(x) for x in subtasks]
+    has_subtask = any(fr.get("subtask") is not None for fr in frames if isinstance(fr, Mapping))
     if log_static:
         logger.log_static()
         for arm, joints in scene.joint_names.items():
             rec.log(f"plots/joints/{arm}/{name}", rr.SeriesLines(names=list(joints)), static=True)
             rec.log(f"plots/tip/{arm}/{name}", rr.SeriesLines(names=["x", "y", "z"]), static=True)
+        if has_subtask:
+            rec.log(f"plots/subtask/{name}", rr.SeriesLines(names=["subtask index"]), static=True)
     qadr = actuated_qadr(scene)  # actuated joints, in actuated_joint_names order
     last_mode = last_subtask = None
+    seen_subtasks: dict[str, int] = {}
+    # the per-step series (body poses, joints, tips, subtask index) go out as columns after the loop: one
+    # call per entity instead of one per entity and step; the tissue, images and text go out as they come
+    n = len(frames)
+    steps, times = np.zeros(n, dtype=np.int64), np.zeros(n)
+    moving = logger.moving_ids
+    xpos, xquat = np.zeros((n, len(moving), 3)), np.zeros((n, len(moving), 4))
+    joints = {arm: [] for arm in scene.arms}
     tips: dict[str, list] = {arm: [] for arm in scene.arms}
+    sub_rows: list[int] = []
+    sub_vals: list[float] = []
     for i, fr in enumerate(frames):
         if not isinstance(fr, Mapping):
             raise LapsimError(f"episode frame {i}: expected a dict, got {type(fr).__name__}")
@@ -504,12 +532,19 @@ def log_episode(rec, scene, frames: Sequence[Mapping[str, Any]], *, name: str = 
             d.xquat[:] = _frame_array(fr, "xquat", (m.nbody, 4), i)
         if "flexvert_xpos" in fr:
             d.flexvert_xpos[:] = _frame_array(fr, "flexvert_xpos", (m.nflexvert, 3), i)
-        logger.log_state(step=step, time=t)
+        steps[i], times[i] = step, t
+        xpos[i], xquat[i] = d.xpos[moving], d.xquat[moving]
+        set_time(rec, step=step, time=t)
+        if logger.tissue == "dynamic":
+            for fx in logger.flexes:
+                logger._log_flex(fx)
+        if logger.camera is not None and logger.n_states % logger.camera_every == 0:
+            logger.log_camera()
+        logger.n_states += 1
         for arm in scene.arms:
             pos, _ = scene.tip_pose(arm)
             tips[arm].append(pos)
-            rec.log(f"plots/joints/{arm}/{name}", rr.Scalars(scene.joint_positions(arm)))
-            rec.log(f"plots/tip/{arm}/{name}", rr.Scalars(pos))
+            joints[arm].append(scene.joint_positions(arm))
         if fr.get("theta") is not None:
             rec.log(f"plots/theta/{name}", rr.Scalars([float(fr["theta"])]))
         if fr.get("mode") is not None:
@@ -521,6 +556,9 @@ def log_episode(rec, scene, frames: Sequence[Mapping[str, Any]], *, name: str = 
             if mode != last_mode:
                 rec.log("log/events", rr.TextLog(f"{name}: mode {mode}", level="INFO"))
                 last_mode = mode
+        if fr.get("subtask") is not None:
+            sub_rows.append(i)
+            sub_vals.append(_subtask_index(fr["subtask"], subtasks, seen_subtasks))
         if fr.get("subtask") is not None and fr["subtask"] != last_subtask:
             rec.log("log/subtasks", rr.TextLog(f"{name}: subtask {fr['subtask']}", level="INFO"))
             last_subtask = fr["subtask"]
@@ -533,6 +571,19 @@ def log_episode(rec, scene, frames: Sequence[Mapping[str, Any]], *, name: str = 
                 set_time(rec, step=step, time=t)
         for key, value in (fr.get("scalars") or {}).items():
             rec.log(f"plots/{key}", rr.Scalars([float(value)]))
+    if n:
+        idx = time_columns(steps, times)
+        for j, b in enumerate(moving.tolist()):
+            rec.send_columns(logger.entities[b], indexes=idx, columns=rr.Transform3D.columns(
+                translation=xpos[:, j], quaternion=quat_xyzw(xquat[:, j])))
+        for arm in scene.arms:
+            rec.send_columns(f"plots/joints/{arm}/{name}", indexes=idx,
+                             columns=rr.Scalars.columns(scalars=np.asarray(joints[arm], dtype=np.float64)))
+            rec.send_columns(f"plots/tip/{arm}/{name}", indexes=idx,
+                             columns=rr.Scalars.columns(scalars=np.asarray(tips[arm], dtype=np.float64)))
+        if sub_rows:
+            rec.send_columns(f"plots/subtask/{name}", indexes=time_columns(steps[sub_rows], times[sub_rows]),
+                             columns=rr.Scalars.columns(scalars=np.asarray(sub_vals)))
     for a, arm in enumerate(scene.arms):
         if tips[arm]:
             rec.log(f"world/task/tips/{arm}/{name}", rr.LineStrips3D([np.array(tips[arm])], radii=0.0006,
