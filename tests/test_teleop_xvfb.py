@@ -156,3 +156,65 @@ def test_headless_rendering_setting_is_refused_in_one_line(display, tmp_path):
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "MUJOCO_GL=egl" in r.stderr and "Traceback" not in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1
+
+
+def _close_window(display: str, window: int) -> None:
+    """Ask the window to close as a window manager's close button does: a WM_DELETE_WINDOW client
+    message (Xvfb runs no window manager, and this xdotool has no windowquit), sent through libX11."""
+    import ctypes
+    import ctypes.util
+
+    x11 = ctypes.CDLL(ctypes.util.find_library("X11"))
+    x11.XOpenDisplay.restype = ctypes.c_void_p
+    x11.XOpenDisplay.argtypes = [ctypes.c_char_p]
+    x11.XInternAtom.restype = ctypes.c_ulong
+    x11.XInternAtom.argtypes = [ctypes.c_void_p, ctypes.c_char_p, ctypes.c_int]
+    x11.XSendEvent.argtypes = [ctypes.c_void_p, ctypes.c_ulong, ctypes.c_int, ctypes.c_long, ctypes.c_void_p]
+    x11.XFlush.argtypes = [ctypes.c_void_p]
+    x11.XCloseDisplay.argtypes = [ctypes.c_void_p]
+
+    class ClientMessage(ctypes.Structure):  # XClientMessageEvent, padded to sizeof(XEvent)
+        _fields_ = [("type", ctypes.c_int), ("serial", ctypes.c_ulong), ("send_event", ctypes.c_int),
+                    ("display", ctypes.c_void_p), ("window", ctypes.c_ulong), ("message_type", ctypes.c_ulong),
+                    ("format", ctypes.c_int), ("l", ctypes.c_long * 5), ("pad", ctypes.c_long * 12)]
+
+    dpy = x11.XOpenDisplay(display.encode())
+    assert dpy, f"cannot open {display}"
+    try:
+        ev = ClientMessage(type=33, send_event=1, display=dpy, window=window, format=32,  # 33: ClientMessage
+                           message_type=x11.XInternAtom(dpy, b"WM_PROTOCOLS", 0))
+        ev.l[0] = x11.XInternAtom(dpy, b"WM_DELETE_WINDOW", 0)
+        assert x11.XSendEvent(dpy, window, 0, 0, ctypes.byref(ev))
+        x11.XFlush(dpy)
+    finally:
+        x11.XCloseDisplay(dpy)
+
+
+def test_closing_the_window_during_a_run_keeps_it_under_a_recovery_name(display, tmp_path):
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "WAYLAND_DISPLAY")}
+    env["DISPLAY"] = display
+    out = tmp_path / "human"
+    proc = subprocess.Popen([sys.executable, "-m", "lapsim", "teleop", TASK, "--out", str(out), "--plain-render"],
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    seen: list[str] = []
+    try:
+        _wait_for(proc, "window open", 90, seen)
+        time.sleep(0.5)
+        subprocess.run(["xdotool", "key", "--delay", "60", "F9"], env=env, check=True, timeout=60)
+        _wait_for(proc, "run 1 started", 30, seen)
+        subprocess.run(["xdotool", "key", "--delay", "60", "KP_6", "KP_6", "KP_8"], env=env, check=True, timeout=60)
+        time.sleep(1.5)  # long enough for a few samples
+        ids = subprocess.run(["xdotool", "search", "--name", "MuJoCo"], env=env, capture_output=True, text=True,
+                             timeout=30).stdout.split()
+        assert ids, "no MuJoCo window found"
+        for w in ids:
+            _close_window(display, int(w))
+        _wait_for(proc, "kept it as", 60, seen)
+        assert proc.wait(timeout=60) == 0, proc.stderr.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    demos = load_set(out)
+    assert len(demos) == 1 and demos[0].name == f"{TASK}_teleop_0000_recovered"
+    assert any("1 run(s) saved" in line for line in seen + [proc.stdout.read()])
