@@ -1,7 +1,7 @@
 """Render endoscope frames of the physical running suture (scene ``davinci_running_suture_tissue``, issue 9)
 at each suturing phase, and time the physics while it sews.
 
-By default the physical task's oracle (``running_suture_tissue``, subject S1, operator seed 0, nominal scene)
+By default the task's oracle (``running_suture``, subject S1, operator seed 0, nominal scene)
 performs the three stitches, and a frame is taken at the first moment of each phase of the first stitch
 and at the end: ``grasp`` (the RT takes the needle), ``puncture`` (the tip goes into the entry tile),
 ``exit`` (the tip comes up through the exit tile), ``handover`` (the LT takes the tip), ``done`` (the
@@ -96,9 +96,9 @@ def perform_with_frames(on_phase) -> dict:
     called at the first moment of each phase of the module docstring."""
     from lapsim.operators.subjects import Operator, subject
     from lapsim.tasks.base import perform
-    from lapsim.tasks.running_suture_tissue import CLOSED_GAP, RunningSutureTissue, suture_proxy
+    from lapsim.tasks.running_suture import CLOSED_GAP, RunningSuture, suture_proxy
 
-    task = RunningSutureTissue()
+    task = RunningSuture()
     scene = task.make_scene(None)
     proxy = suture_proxy(scene)
     inner = scene.step

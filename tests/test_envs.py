@@ -340,19 +340,18 @@ def test_clip_deployment_grasp_of_the_wall_is_a_milestone():
     env.close()
 
 
-def test_running_suture_first_needle_pass_is_a_milestone():
+def test_running_suture_first_stitch_is_a_milestone():
     env = _make("lapsim/RunningSuture-v0")
     policy = OraclePolicy(env, "S1", seed=0)
-    first, obs, info, _ = _run_until(env, policy, 0, "needle_passed", 2000)
-    assert [e.detail for e in info["events"] if e.kind == "needle_passed"] == ["0"]
+    first, obs, info, _ = _run_until(env, policy, 0, "stitch_done", 3000)
+    assert [e.detail for e in info["events"] if e.kind == "stitch_done"] == ["0"]
     assert first["milestones"] == 0 and info["milestones"] == 1 and _feature(env, obs, "passes") == 1.0
     assert info["progress"] >= 1 / 3 > first["progress"]
-    # the distances now refer to suture point 1 (read the sites from MuJoCo)
+    # the distances now refer to stitch 1's entry hole (read the sites from MuJoCo)
     scene = env.unwrapped.scene
-    det = next(p for p in scene.proxies if type(p).__name__ == "NeedlePassDetector")
-    tip = scene.data.site_xpos[det.tip]
-    entry1 = scene.data.site_xpos[mujoco.mj_name2id(scene.model, mujoco.mjtObj.mjOBJ_SITE,
-                                                    det.spec.entry_sites[1])]
+    m, d = scene.model, scene.data
+    tip = d.site_xpos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, scene.spec.tissue["needle"]["tip_site"])]
+    entry1 = d.site_xpos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, scene.spec.tissue["pad"]["entry_holes"][1])]
     assert _feature(env, obs, "tip_to_entry") == pytest.approx(float(np.linalg.norm(tip - entry1)), abs=1e-9)
     env.close()
 

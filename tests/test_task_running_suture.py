@@ -1,4 +1,4 @@
-"""The running suture on the physical pad (issue 9, task ``running_suture_tissue``, not registered yet): subtasks,
+"""The running suture on the physical pad (issue 9, task ``running_suture``): subtasks,
 the success check read from the suture physics, the closed-loop oracle with its handovers and pulls.
 
 The oracle checks run on two performances (seeds 0 and 1: subjects S1 and S2 with their variability
@@ -16,9 +16,9 @@ from conftest import SUBJECTS
 from lapsim.operators.subjects import Operator, subject
 from lapsim.tasks.base import perform
 from lapsim.sim.puncture import TEAR_FORCE
-from lapsim.tasks.running_suture_tissue import HOLE_TOLERANCE, RunningSutureTissue, suture_proxy, thread_path
+from lapsim.tasks.running_suture import HOLE_TOLERANCE, RunningSuture, suture_proxy, thread_path
 
-pytestmark = pytest.mark.xdist_group("running_suture_tissue")  # one worker shares its performances
+pytestmark = pytest.mark.xdist_group("running_suture")  # one worker shares its performances
 
 SEEDS = (0, 1)
 
@@ -51,14 +51,19 @@ def _summary(task, demo, seed: int) -> dict:
 
 def _run(seed: int) -> dict:
     """Performance ``seed`` again, from scratch (as the contract's runs were made)."""
-    task = RunningSutureTissue()
+    task = RunningSuture()
     op = Operator(subject(SUBJECTS[seed % 3]), seed)
     return _summary(task, perform(task, op, jitter_seed=seed), seed)
 
 
 @pytest.fixture(scope="module")
-def runs():
-    return [_run(seed) for seed in SEEDS]
+def runs(oracle_run):
+    """Seeds 0 and 1, the task contract's own performances (shared through ``oracle_run``)."""
+    out = []
+    for seed in SEEDS:
+        run = oracle_run("running_suture", seed)
+        out.append(_summary(run.task, run.demo, seed))
+    return out
 
 
 def _windows(run) -> dict[int, tuple[float, float]]:
@@ -73,9 +78,9 @@ def _windows(run) -> dict[int, tuple[float, float]]:
 
 # ------------------------------------------------------------------------------------- the subtasks
 def test_subtasks_are_table_II():
-    task = RunningSutureTissue()
+    task = RunningSuture()
     assert [(s.name, s.automatable) for s in task.subtasks] == TABLE_II
-    assert (task.name, task.scene_name, task.robot, task.rate) == ("running_suture_tissue",
+    assert (task.name, task.scene_name, task.robot, task.rate) == ("running_suture",
                                                                    "davinci_running_suture_tissue", "davinci", 40.0)
     scene = task.make_scene()
     assert (scene.spec.tissue["right_arm"], scene.spec.tissue["left_arm"]) == (RT, LT)
@@ -84,7 +89,7 @@ def test_subtasks_are_table_II():
 # ------------------------------------------------------------------------------------- success check
 def _sewn(stitches: int, settle: int = 20):
     """A fresh scene with the thread put through the first ``stitches`` stitches at their marks."""
-    task = RunningSutureTissue()
+    task = RunningSuture()
     scene = task.make_scene()
     proxy = suture_proxy(scene)
     proxy.thread_through(scene.model, scene.data, stitches)
@@ -93,7 +98,7 @@ def _sewn(stitches: int, settle: int = 20):
 
 
 def test_nothing_sewn_fails_every_stitch():
-    task = RunningSutureTissue()
+    task = RunningSuture()
     scene = task.make_scene()
     checks = task.criteria(scene)
     assert not task.success(scene)

@@ -40,13 +40,16 @@ to its target, horizontally (held). Features per pin ``k``: ``pin{k}_to_target``
 the foot centre to its target), ``pin{k}_held`` (0/1), ``pin{k}_placed`` (0/1: upright, free, on the
 face, within ``place_radius``, as the task's check); then ``tool_to_next_pin`` (m).
 
-**running_suture** (3 stages: the needle passed suture points 0, 1, 2 in order). Shaping toward the
-next point ``c``: while no tool holds the needle, 0.3 closeness of the nearer jaw gap to the needle's
-grip site (so that reaching for the needle already pays); once a tool holds it, 0.3 + 0.3 closeness of
-the needle tip to entry ``c`` (reach 0.1 m) + 0.39 if the tip is inside the pad having gone in through
-entry ``c``. Features: ``tip_to_entry``, ``tip_to_exit`` (m, to the next point's sites; 0 when all are
-passed), ``passes`` (count), ``right_holds_needle``, ``left_holds_needle``, ``tip_inside`` (0/1),
-``jaw_to_needle`` (m, the nearer jaw gap to the needle's grip site).
+**running_suture** (3 stages: stitches 0, 1, 2 sewn in order on the physical pad: the needle out of the
+stitch, event ``stitch_done``, and the thread through its holes; read from the suture proxy,
+:mod:`lapsim.sim.puncture`). Impossible once a stitch tore. Shaping toward the next stitch ``c``: while
+no tool holds the needle, 0.3 closeness of the nearer jaw gap to the needle's grip site (so that
+reaching for the needle already pays); once a tool holds it, 0.3 + 0.3 closeness of the needle tip to
+entry hole ``c`` (reach 0.1 m) + 0.39 while the needle is in stitch ``c``'s tissue. Features:
+``tip_to_entry``, ``tip_to_exit`` (m, to the next stitch's hole sites, which sit on the marks until
+the needle makes the holes; 0 when all are sewn), ``passes`` (count), ``right_holds_needle``,
+``left_holds_needle``, ``tip_inside`` (0/1: the needle is in stitch ``c``), ``jaw_to_needle`` (m, the
+nearer jaw gap to the needle's grip site).
 """
 
 from __future__ import annotations
@@ -59,8 +62,8 @@ import numpy as np
 
 from lapsim.errors import LapsimError
 from lapsim.sim.proxies import ClipProxy, GraspProxy
+from lapsim.sim.puncture import SutureProxy
 from lapsim.sim.scene import Scene
-from lapsim.sim.task_proxies import NeedlePassDetector
 
 #: reference distance (m) of the approach shaping: no shaping reward farther away than this
 REACH = 0.08
@@ -369,10 +372,12 @@ class RunningSutureProgress(TaskProgress):
     def __init__(self, task, scene: Scene):
         super().__init__(task, scene)
         t = scene.spec.tissue
-        self.detector = _proxy(scene, NeedlePassDetector)
-        self.tip = self.detector.tip
-        self.n_points = len(self.detector.entry)
+        self.suture = _proxy(scene, SutureProxy)
+        self.tip = self.suture.tip
+        self.n_points = self.suture.n
         self.n_milestones = self.n_points
+        self.entry = [_id(scene, mujoco.mjtObj.mjOBJ_SITE, n) for n in t["pad"]["entry_holes"]]
+        self.exit = [_id(scene, mujoco.mjtObj.mjOBJ_SITE, n) for n in t["pad"]["exit_holes"]]
         self.right = _proxy(scene, GraspProxy, t.get("right_arm", scene.arms[0]))
         self.left = _proxy(scene, GraspProxy, t.get("left_arm", scene.arms[-1]))
         self.jaw_gaps = [_id(scene, mujoco.mjtObj.mjOBJ_SITE, f"{arm}/grasp") for arm in scene.arms]
@@ -382,29 +387,27 @@ class RunningSutureProgress(TaskProgress):
         return ([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0], [MAX_DISTANCE, MAX_DISTANCE, 16.0, 1.0, 1.0, 1.0, MAX_DISTANCE])
 
     def _passes(self) -> int:
+        """The stitches sewn in order from the first (the needle out of them and the thread through)."""
         c = 0
-        for i in self.detector.passed:
-            if i == c:
-                c += 1
-            elif c > 0 and i == c - 1:
-                continue
-            else:
+        for st in self.suture.stitches:
+            if st.state != "done" or not st.threaded:
                 break
+            c += 1
         return c
 
     def _evaluate(self):
         d = self.scene.data
         c = self._passes()
-        self.possible = c >= self.n_points
+        self.possible = not any(st.state == "torn" for st in self.suture.stitches)
         tip = d.site_xpos[self.tip]
         rh, lh = self.right.held is not None, self.left.held is not None
         grip = d.site_xpos[self.needle_grip]
         to_needle = min(float(np.linalg.norm(d.site_xpos[g] - grip)) for g in self.jaw_gaps)
         if c >= self.n_points:
             return [0.0, 0.0, float(c), float(rh), float(lh), 0.0, to_needle], c, float(c)
-        to_entry = float(np.linalg.norm(tip - self.detector.entry[c]))
-        to_exit = float(np.linalg.norm(tip - self.detector.exit[c]))
-        inside = self.detector.inside == c
+        to_entry = float(np.linalg.norm(tip - d.site_xpos[self.entry[c]]))
+        to_exit = float(np.linalg.norm(tip - d.site_xpos[self.exit[c]]))
+        inside = self.suture.current == c
         if rh or lh:
             partial = 0.3 + 0.3 * closeness(to_entry, 0.1) + 0.39 * float(inside)
         else:

@@ -201,6 +201,7 @@ def add_foam_pad(spec: mujoco.MjSpec, frame: TaskFrame = TaskFrame(), *, prefix:
     start_u = -hx + 0.004
     start_site = base.add_site(name=f"{prefix}/start", pos=[start_u, 0, top], size=[0.0015, 0, 0], rgba=[0, 0, 0, 0])
     _visual(base, type=_CYL, size=[0.002, 0.0003, 0], pos=[start_u, 0, top + 0.0002], rgba=[0.1, 0.1, 0.1, 1])
+    base.add_site(name=f"{prefix}/end", pos=[hx - 0.004, 0, top], size=[0.0015, 0, 0], rgba=[0, 0, 0, 0])  # the end point
     n = range(n_points)
     edge_hv = edge_width / 2
     return FoamPadLayout(

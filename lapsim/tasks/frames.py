@@ -131,10 +131,17 @@ def _pin_transfer(scene):
 
 
 def _running_suture(scene):
+    """The needle, each stitch's entry and exit hole (``entryI``/``exitI``: sites on the pad's tiles, at
+    their marks until the needle makes the hole, then where it made it) and the pad's start and end."""
+    pad = scene.spec.tissue["pad"]
+    prefix = pad["entry_holes"][0].split("/", 1)[0]
     names, getters = ["needle"], [_site(scene, "needle/grasp")]
-    for site in _site_names(scene, "pad/"):
-        names.append(site.split("/", 1)[1])
-        getters.append(_site(scene, site))
+    for i, (entry, exit_) in enumerate(zip(pad["entry_holes"], pad["exit_holes"])):
+        names += [f"entry{i}", f"exit{i}"]
+        getters += [_site(scene, entry), _site(scene, exit_)]
+    for end in ("start", "end"):
+        names.append(end)
+        getters.append(_site(scene, f"{prefix}/{end}"))
     return FrameReader(names, getters)
 
 

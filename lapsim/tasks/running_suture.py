@@ -1,6 +1,6 @@
 """The running suture (Table II of the da Vinci paper) on the physical pad of issue 9: task
-``running_suture_tissue``, not registered yet (see below), beside the geometric ``running_suture``
-(:mod:`lapsim.tasks.running_suture`), whose subtasks, grasps and handovers it shares.
+``running_suture``. How the tools grasp, hand over and carry the needle is
+:mod:`lapsim.tasks.suture_handling`.
 
 The right tool (RT) is ``psm1`` (it sits on the right of the endoscope's view) and the left tool (LT)
 ``psm2``, as the scene's ``tissue["right_arm"]`` / ``tissue["left_arm"]`` say. Six subtasks, the
@@ -13,18 +13,16 @@ automatable ones (the LT's transport motions) starred in the paper::
     5  Grasp needle (RT) from (LT) Insert needle (RT), grasp it (LT)
     6* Pull thread out (LT), move back to pod end point (LT)
 
-Not registered: its oracle does not yet reach the 95 % of 50 seeds the tasks promise (``lapsim bench
-tasks`` on it: see the README); the task contract runs every registered task. The scene is
-``davinci_running_suture_tissue`` (issue 9): the tiled foam pad with its 3 mm incision,
+The scene is ``davinci_running_suture_tissue`` (issue 9): the tiled foam pad with its 3 mm incision,
 the needle that punctures it (:mod:`lapsim.sim.puncture`: tip first, at 0.7 N, held on its own arc
 by a hinge in the tissue, torn past 3 N or 0.01 N m) and the thread that runs through the stitches'
 holes as they are sewn (:mod:`lapsim.sim.suture`).
 
-Success (from the physics, :meth:`RunningSutureTissue.criteria`): for each stitch i, in order, the thread
+Success (from the physics, :meth:`RunningSuture.criteria`): for each stitch i, in order, the thread
 runs through its entry hole and then its exit hole (read from the drawn thread tendon's own path:
 its wrap points, in order, lie on the holes the needle really made, and the stitch is threaded); no
 stitch tore; and each stitch's entry and exit lie within ``HOLE_TOLERANCE`` (3 mm
-horizontally, under a third of a tile's 10 mm) of their marks. The run's report (:meth:`RunningSutureTissue.report`, also in a recording's ``meta``) gives
+horizontally, under a third of a tile's 10 mm) of their marks. The run's report (:meth:`RunningSuture.report`, also in a recording's ``meta``) gives
 per stitch the entry and exit errors (mm), the peak thread tension (N), the gap closure the pulls
 reached and the gap left at the end.
 
@@ -64,8 +62,8 @@ from lapsim.sim.scene import Scene
 from lapsim.tasks.base import Command, Task
 from lapsim.tasks.motion import OracleFailure, Script
 from lapsim.tasks.pin_transfer import grasp_proxy
-from lapsim.tasks.running_suture import (HANDOVER_LIFT, NOMINAL, PHI_RT, PSI_HANDOVER, PSI_START, TAIL_CLEAR, UP,
-                                         RunningSuture, _Needle, _Performance)
+from lapsim.tasks.suture_handling import (HANDOVER_LIFT, NOMINAL, PHI_RT, PSI_HANDOVER, PSI_START, SUBTASKS, TAIL_CLEAR,
+                                          UP, _Needle, _Performance)
 
 HOLE_TOLERANCE = 0.003  # m: an entry or exit farther than this (horizontally) from its mark fails the stitch (a third of a tile)
 THREAD_ON_HOLE = 0.0005  # m: the drawn thread's wrap point at a hole lies this close to the hole the needle made
@@ -73,12 +71,14 @@ CLOSED_GAP = 0.0003  # m: a pull stops when the incision's gap at the stitch is 
 PULL_TENSION = 1.2  # N: ... or the thread's tension reaches this (a stitch shuts at ~0.85 N)
 PULL_REACH = 0.13  # m: the longest pull (the first stitch's needs ~0.11 m of the 0.15 m thread)
 PULL_SPEED = 0.06  # m/s: the pull's nominal speed
-YIELD_FORCE = 5e-5  # m/N per control period: how the hand gives way to the tissue's load on the needle ...
-YIELD_TORQUE = 0.5  # rad/(N m) per control period: ... and to its twist (see _GivingWay)
+YIELD_FORCE = 5e-5  # m/N per control period: how the hand gives way to the tissue's load on the needle (_GivingWay)
 YIELD_STEP = 5e-5  # m per control period: the most the hand gives way (5 mm/s; the tiles pressed to their floor are stiff)
 YIELD_FADE = 0.3  # s: the time constant with which the give fades once the needle is out
-PSI_END = np.deg2rad(-22.0)  # tip angle when the RT has driven it (its jaws 4 mm above the pad; the geometric task's -16 deg
-#                               pressed them into the tiles)
+AIM_GAIN = 0.02  # per control period (0.5 s time constant): the RT's correction of the needle's centre onto the
+#                 planned circle while it drives the tip to the entry (see _PadPerformance._insert)
+PAD_TOUCH = 0.5  # N: once the tip is out, the RT stops driving where the pad pushes its tool head this hard
+PSI_END = np.deg2rad(-22.0)  # tip angle when the RT has driven it (its jaws 4 mm above the pad; -16 deg pressed them
+#                               into the tiles)
 
 
 class _PadNeedle(_Needle):
@@ -108,14 +108,14 @@ def thread_path(scene: Scene) -> list[np.ndarray]:
     return [pts[j].copy() for j in range(a, a + n)]
 
 
-class RunningSutureTissue(Task):
-    name = "running_suture_tissue"
+class RunningSuture(Task):
+    name = "running_suture"
     scene_name = "davinci_running_suture_tissue"
     robot = "davinci"
     rate = 40.0
     control_rate = 100.0
     max_duration = 150.0
-    subtasks = RunningSuture.subtasks
+    subtasks = SUBTASKS
 
     # ------------------------------------------------------------------ success
     def criteria(self, scene: Scene) -> dict[str, bool]:
@@ -154,16 +154,22 @@ class RunningSutureTissue(Task):
     # ------------------------------------------------------------------ oracle
     def oracle(self, scene: Scene, operator: Operator) -> Iterator[Command]:
         perf = _PadPerformance(scene, operator, self.control_rate)
-        yield from _GivingWay(perf).run(perf.run())
+        way = _GivingWay(perf)
+        perf.pad_push = way.pad_push
+        yield from way.run(perf.run())
 
 
 class _GivingWay:
     """The hand gives way to the tissue, as a surgeon does who watches it deform: while the needle is in
     the tissue, each control period the load the tissue puts on the needle
-    (:meth:`lapsim.sim.puncture.SutureProxy.hinge_load`, force F and torque T about its centre) moves
-    the tools that hold it by ``YIELD_FORCE`` F (m) and turns them by ``YIELD_TORQUE`` T (rad) about the
-    needle's centre, integrated, on top of their planned targets (mapped to the joints through the
-    tip's damped pseudo-inverse Jacobian). It gives way to the change of the load since the puncture, not
+    (:meth:`lapsim.sim.puncture.SutureProxy.hinge_load`, force F) moves the tools that hold it by
+    ``YIELD_FORCE`` F (m), integrated, on top of their planned targets (mapped to the joints through the
+    tip's damped pseudo-inverse Jacobian; their orientation is kept). The hand does not give way to the
+    twist T: a give that turned the tools about the needle's centre by 0.5 rad/(N m) per period ran
+    away once the needle spanned the incision (measured, seed 30 at stitch 2: the turn grew by 0.1 rad/s
+    while the twist it answered stayed near 2 mN m, since the needle held in both halves cannot follow
+    it, and the turn of the real tool about the needle's centre loaded the hinge in the needle's plane
+    to the 3 N tear in 1 s; 7 of the 11 failures of 50 seeds were such tears as the tail was turned out). It gives way to the change of the load since the puncture, not
     to the load itself: the tip went in pressing the entry tile down 0.7 mm at 0.7 N, and a hand that
     let the tile spring back would lift the needle's arc by as much and bring it out 1-3 mm past its exit
     mark. The tool that holds the needle also gives way, with the same ``YIELD_FORCE``, to the pad
@@ -187,7 +193,7 @@ class _GivingWay:
         self._is_tile = np.zeros(m.ngeom, bool)
         self._is_tile[list(self.proxy.tile_geom.values())] = True
         self._f6 = np.zeros(6)
-        self.offset = {arm: np.zeros(6) for arm in self.scene.arms}  # world (dp, dtheta about the tip)
+        self.offset = {arm: np.zeros(6) for arm in self.scene.arms}  # world (dp, dtheta = 0 about the tip)
         self._base = None  # the tissue's load on the needle just after the puncture
 
     def run(self, commands: Iterator[Command]) -> Iterator[Command]:
@@ -195,20 +201,24 @@ class _GivingWay:
         fade = float(np.exp(-self.sc.dt / YIELD_FADE))
         for cmd in commands:
             if proxy.current is not None:
-                f, tau = (np.asarray(v) for v in proxy.hinge_load(d))
+                f = np.asarray(proxy.hinge_load(d)[0])
                 if self._base is None:  # the push the hand had on the needle as it went in: kept
-                    self._base = (f, tau)
-                f, tau = f - self._base[0], tau - self._base[1]
+                    self._base = f
+                f = f - self._base
                 holders = [a for a, g in self._grasp.items() if g.held is not None]
-                c = d.xpos[proxy.needle]
-                pressed = self._pad_push(holders)
+                pressed = self.pad_push(holders)
                 for arm in holders:
-                    tip = d.site_xpos[self._site[arm]]
-                    w = YIELD_TORQUE / len(holders) * tau
                     v = YIELD_FORCE * (f / len(holders) + pressed[arm])
                     v *= min(1.0, YIELD_STEP / max(float(np.linalg.norm(v)), 1e-12))
-                    v = v + np.cross(w, tip - c)
-                    self.offset[arm] = self.offset[arm] + np.concatenate([v, w])
+                    self.offset[arm][:3] += v
+            elif self.perf.aim is not None and self._grasp[self.perf.aim[0]].held is not None:
+                # the eye on the needle as it goes in: its centre is kept on the planned circle's centre
+                self._base = None
+                arm, centre = self.perf.aim
+                err = self.scene.task_frame()[1] @ (centre - self.perf.needle.pose()[0])
+                v = AIM_GAIN * err
+                v *= min(1.0, YIELD_STEP / max(float(np.linalg.norm(v)), 1e-12))
+                self.offset[arm][:3] += v
             else:
                 self._base = None
                 for arm in self.offset:
@@ -221,7 +231,7 @@ class _GivingWay:
                 cmd = Command(targets=targets, label=cmd.label, automatic=cmd.automatic)
             yield cmd
 
-    def _pad_push(self, arms: list[str]) -> dict[str, np.ndarray]:
+    def pad_push(self, arms: list[str]) -> dict[str, np.ndarray]:
         """The force (N, world) the pad's tiles put on each of ``arms`` through their contacts."""
         m, d = self.scene.model, self.scene.data
         out = {arm: np.zeros(3) for arm in arms}
@@ -251,12 +261,14 @@ class _GivingWay:
 
 
 class _PadPerformance(_Performance):
-    """The geometric task's performance (grasps, handovers, carries) with the pad's insertion, tail-out
-    and pulls."""
+    """The performance on the pad: the shared grasps, handovers and carries with the pad's insertion,
+    tail-out and pulls (its script, :meth:`run`)."""
 
     def __init__(self, scene: Scene, operator: Operator, control_rate: float):
         super().__init__(scene, operator, control_rate)
         self.needle = _PadNeedle(scene)
+        self.pad_push: Callable[[list[str]], dict[str, np.ndarray]] | None = None  # _GivingWay.pad_push
+        self.aim: tuple[str, np.ndarray] | None = None  # (arm, planned needle centre, task frame): _GivingWay aims
 
     def run(self) -> Iterator[Command]:
         scene, sc, needle = self.scene, self.sc, self.needle
@@ -325,6 +337,14 @@ class _PadPerformance(_Performance):
         if st.state != "done":
             raise OracleFailure(f"{self.scene.name}: the needle's tail did not leave stitch {i + 1} ({st.state})")
 
+    def _touching(self, arm: str) -> bool:
+        """Whether the pad pushes ``arm``'s tool head with ``PAD_TOUCH`` or more (the tool driving the needle on
+        would press the tiles down and drag the needle's hinge with them: measured, seed 20 at stitch 3, the
+        RT's head on the entry tiles at 4 N and the hinge torn at 3 N within 0.25 s)."""
+        if self.pad_push is None:
+            return False
+        return float(np.linalg.norm(self.pad_push([arm])[arm])) >= PAD_TOUCH
+
     def _measure_grip_commanded(self, sc: Script, needle: _Needle, arm: str) -> None:
         p_c, q_c = sc.commanded_pose(arm)
         R_c = geometry.mj_quat2mat(q_c)
@@ -370,14 +390,20 @@ class _PadPerformance(_Performance):
             # aim from where the needle really is now: the hand's drift since the grasp moved the tool off
             # its command, so the grip is taken between the commanded tool pose and the real needle
             self._measure_grip_commanded(sc, needle, self.rt)
+            # and watch it on the way in: the hand's drift and the tile's push on the tip (0.7 N before it
+            # punctures) lift the needle's centre off the planned circle by up to 1.1 mm and bring the tip
+            # in up to 3.2 mm past its mark (measured, S3 seed 2); the RT keeps the centre on the plan
+            self.aim = (self.rt, needle.axes(i)[2])
             for cmd in self._turn(sc, needle, self.rt, i, psi0, PSI_END, NOMINAL["insert"], label):
                 yield cmd
                 if st.state != "open":
                     break
+            self.aim = None
             if st.state == "inserted":
                 rest = self._to_psi(needle, i, PSI_END)
                 if rest > 0.0:
-                    yield from self._spin(sc, needle, self.rt, rest, max(0.3, NOMINAL["insert"] * rest / span), label)
+                    yield from self._spin(sc, needle, self.rt, rest, max(0.3, NOMINAL["insert"] * rest / span), label,
+                                          stop=lambda: st.exit is not None and self._touching(self.rt))
             yield from sc.hold(0.05, label)
             if st.state == "torn":
                 raise OracleFailure(f"{scene.name}: the tissue tore at stitch {i + 1} ({'; '.join(st.events)})")

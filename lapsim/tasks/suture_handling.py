@@ -1,31 +1,16 @@
-"""The suturing task of the da Vinci paper (Padoy & Hager, Table II): a running suture with three
-needle insertions, performed with both PSMs.
+"""How the running suture's tools handle the needle (the task itself is :mod:`lapsim.tasks.running_suture`):
+the needle's geometry and insertion poses, the needle-driver grip, and the pieces of a performance that
+do not depend on the tissue (grasp with retries, release, carry, turn along the insertion circle).
 
-The right tool (RT) is ``psm1`` (it sits on the right of the endoscope's view) and the left tool (LT)
-``psm2``, as the scene's ``tissue["right_arm"]`` / ``tissue["left_arm"]`` say. Six subtasks, the
-automatable ones (the LT's transport motions) starred in the paper::
+Both tools hold the needle in the standard needle-driver grip: the wire across the jaws (along the
+hinge axis), the needle's plane square to the jaws, the RT near the tail, the LT near the tip. The
+needle is inserted by turning it about the axis of its circle, which lies along the incision above the
+pad. The pieces are closed-loop: each grasp aims at where the needle really is, is checked on the grasp
+proxy and retried after a miss; the pose in which a tool really holds the needle is measured after
+each grasp and every later needle pose is converted to a tool pose through it.
 
-    1  Grasp needle (RT) from pod, move to 1st suture point (RT), Insert needle (RT), grasp it (LT)
-    2* Pull thread out (LT), move back to 2nd suture point (LT)
-    3  Grasp needle (RT) from (LT), Insert needle (RT), grasp it (LT)
-    4* Pull thread out (LT), move back to 3rd suture point (LT)
-    5  Grasp needle (RT) from (LT) Insert needle (RT), grasp it (LT)
-    6* Pull thread out (LT), move back to pod end point (LT)
-
-Success (from the physics state): the needle-pass detector saw the needle's tip go in at entry i and
-come out at exit i for i = 0, 1, 2, in that order.
-
-How the needle is driven. Both tools hold the needle in the standard needle-driver grip: the wire
-across the jaws (along the hinge axis), the needle's plane square to the jaws, the RT near the tail,
-the LT near the tip. The needle is inserted by turning it about the axis of its circle, which lies
-along the incision, 9.8 mm above the pad, so that its tip goes down 5 mm before the entry site's
-line and comes up 5 mm before the exit site's (the detector allows 4 mm, here 2 mm are used): the
-RT turns it (a twist about its own jaw axis), the LT takes its tip, the RT lets go, and the LT turns
-it on until the tail is out, pulls the thread and brings the needle, turned round, to the next
-point, where the RT takes it back at its tail. The oracle is closed-loop: each grasp aims at where
-the needle really is, is checked on the grasp proxy and retried after a miss; the pose in which a
-tool really holds the needle is measured after each grasp and every later needle pose is converted
-to a tool pose through it; an insertion that the detector did not see is backed out and redone.
+(This was the geometric running suture's module; that task, which passed the needle through a rigid
+box and read geometric flags, was retired when the physical one became ``running_suture``.)
 """
 
 from __future__ import annotations
@@ -35,11 +20,9 @@ from typing import Callable, Iterator
 import numpy as np
 
 from lapsim import geometry
-from lapsim.errors import LapsimError
 from lapsim.operators.subjects import Operator
 from lapsim.sim.scene import Scene
-from lapsim.sim.task_proxies import NeedlePassDetector
-from lapsim.tasks.base import Command, Subtask, Task
+from lapsim.tasks.base import Command, Subtask
 from lapsim.tasks.motion import OracleFailure, Script
 from lapsim.tasks.pin_transfer import grasp_proxy, tip_frame
 
@@ -50,7 +33,6 @@ HALF_CHORD = 0.005  # half the distance between the tip's way in and way out (m)
 PHI_RT = np.deg2rad(6.0)  # where the RT holds the needle: this far along the arc from the tail
 PHI_LT_FROM_TIP = np.deg2rad(6.0)  # where the LT holds it: this far back from the tip
 PSI_START = np.deg2rad(-150.0)  # tip angle (about the circle's axis, from the across direction) at the start
-PSI_END = np.deg2rad(-16.0)  # ... when the RT has driven it (its tail end just above the pad)
 TAIL_CLEAR = np.deg2rad(14.0)  # the LT turns the needle on until its tail is this far past the exit line
 PSI_HANDOVER = PSI_START  # tip angle in which the LT presents the needle to the RT
 HANDOVER_LIFT = 0.012  # ... this much higher than the insertion start
@@ -123,49 +105,20 @@ def grip_pose(needle: _Needle, pose, phi: float, side: float, flip: bool = False
     return needle.point(pose, phi), np.stack([x, y, z], axis=1)
 
 
-class RunningSuture(Task):
-    name = "running_suture"
-    scene_name = "davinci_running_suture"
-    robot = "davinci"
-    rate = 40.0
-    control_rate = 100.0
-    max_duration = 150.0
-    subtasks = (
-        Subtask("Grasp needle (RT) from pod, move to 1st suture point (RT), Insert needle (RT), grasp it (LT)"),
-        Subtask("Pull thread out (LT), move back to 2nd suture point (LT)", True),
-        Subtask("Grasp needle (RT) from (LT), Insert needle (RT), grasp it (LT)"),
-        Subtask("Pull thread out (LT), move back to 3rd suture point (LT)", True),
-        Subtask("Grasp needle (RT) from (LT) Insert needle (RT), grasp it (LT)"),
-        Subtask("Pull thread out (LT), move back to pod end point (LT)", True),
-    )
-
-    # ------------------------------------------------------------------ success
-    def passes(self, scene: Scene) -> list[int]:
-        """The suture points the needle passed through, in order (repeats of the same point merged)."""
-        det = next((p for p in scene.proxies if isinstance(p, NeedlePassDetector)), None)
-        if det is None:
-            raise LapsimError(f"scene {scene.name!r}: no needle-pass detector")
-        out: list[int] = []
-        for i in det.passed:
-            if not out or out[-1] != i:
-                out.append(int(i))
-        return out
-
-    def criteria(self, scene: Scene) -> dict[str, bool]:
-        """Each stitch passed, in order, and no pass beyond the last stitch."""
-        passes = self.passes(scene)
-        n = len(scene.spec.tissue["entry"])
-        checks = {f"stitch {i + 1} passed in order": passes[:i + 1] == list(range(i + 1)) for i in range(n)}
-        checks["no extra pass"] = len(passes) <= n
-        return checks
-
-    # ------------------------------------------------------------------ oracle
-    def oracle(self, scene: Scene, operator: Operator) -> Iterator[Command]:
-        yield from _Performance(scene, operator, self.control_rate).run()
+#: Table II of Padoy & Hager (the star: the LT's automatable transport motions)
+SUBTASKS = (
+    Subtask("Grasp needle (RT) from pod, move to 1st suture point (RT), Insert needle (RT), grasp it (LT)"),
+    Subtask("Pull thread out (LT), move back to 2nd suture point (LT)", True),
+    Subtask("Grasp needle (RT) from (LT), Insert needle (RT), grasp it (LT)"),
+    Subtask("Pull thread out (LT), move back to 3rd suture point (LT)", True),
+    Subtask("Grasp needle (RT) from (LT) Insert needle (RT), grasp it (LT)"),
+    Subtask("Pull thread out (LT), move back to pod end point (LT)", True),
+)
 
 
 class _Performance:
-    """One performance of the running suture: the script, the needle and how each tool holds it."""
+    """One performance of the running suture: the script, the needle and how each tool holds it (the
+    task's own script is :meth:`lapsim.tasks.running_suture._PadPerformance.run`)."""
 
     def __init__(self, scene: Scene, operator: Operator, control_rate: float):
         t = scene.spec.tissue
@@ -174,59 +127,6 @@ class _Performance:
         self.sc = Script(scene, operator, control_rate)
         self.needle = _Needle(scene)
         self._grips: dict[str, tuple[np.ndarray, np.ndarray]] = {}  # arm -> needle pose in its tip frame
-
-    def run(self) -> Iterator[Command]:
-        scene, sc, needle = self.scene, self.sc, self.needle
-        operator = sc.op
-        t = scene.spec.tissue
-        n_points = len(needle.entry)
-        # 1: the RT takes the needle from the pad (the LT gets out of the way meanwhile)
-        _, _, c0 = needle.axes(0)
-        a0, w0, _ = needle.axes(0)
-        wait_lt = c0 - 0.022 * w0 + 0.012 * a0 + 0.018 * UP
-        yield from self._grasp(sc, needle, self.rt, PHI_RT, -1.0, 0, others={self.lt: (wait_lt, None)})
-        pose = needle.pose()
-        lifted = (pose[0] + 0.015 * UP, pose[1])
-        yield from self._carry(sc, self.rt, lifted, NOMINAL["lift"], 0, deviation=0.3, n_via=1)
-        for i in range(n_points):
-            label = 2 * i
-            psi0 = PSI_START + float(np.clip(operator.approach_angles()[0], -0.12, 0.12))
-            # to the suture point (first one: carried from the pad; later: taken from the LT)
-            if i > 0:
-                yield from self._grasp(sc, needle, self.rt, PHI_RT, -1.0, label)
-                yield from self._release(sc, self.lt, label)
-            above = needle.insertion_pose(i, psi0, lift=0.010)
-            yield from self._carry(sc, self.rt, above, NOMINAL["to_point"] if i == 0 else NOMINAL["present"], label,
-                                   detour=0.01 * UP if i == 0 else None)
-            yield from sc.hesitate(label)
-            start = needle.insertion_pose(i, psi0)
-            end_pose = needle.insertion_pose(i, PSI_END)
-            lt_flip, lt_q = self._grasp_config(sc, needle, self.lt, end_pose, self.arc_lt(needle), +1.0)
-            lt_pre = self._pre_grasp(needle, end_pose, self.arc_lt(needle), +1.0, lt_flip)
-            yield from self._carry(sc, self.rt, start, NOMINAL["descend"], label, deviation=0.2, n_via=1,
-                                   others={self.lt: lt_pre}, seed={self.lt: lt_q})
-            yield from self._insert(sc, scene, needle, i, psi0, label)
-            # the LT takes the needle's tip, the RT lets go
-            yield from self._grasp(sc, needle, self.lt, self.arc_lt(needle), +1.0, label, reach=False, flip=lt_flip)
-            yield from self._release(sc, self.rt, label)
-            # the automatic part: pull through, pull the thread, bring the needle to the next point
-            label += 1
-            sc.automatic = {self.lt: True}
-            psi_out = needle.tail_exit_psi() + TAIL_CLEAR
-            yield from self._turn(sc, needle, self.lt, i, PSI_END, psi_out, NOMINAL["pull"], label)
-            c, R = needle.pose()
-            a, _, _ = needle.axes(i)
-            yield from self._carry(sc, self.lt, (c + 0.022 * UP + 0.008 * a, R), NOMINAL["thread"], label,
-                                   deviation=0.5)
-            if i + 1 < n_points:
-                present = needle.insertion_pose(i + 1, PSI_HANDOVER, lift=HANDOVER_LIFT + 0.010)
-                yield from self._carry(sc, self.lt, present, NOMINAL["back"], label, detour=0.008 * UP)
-            else:
-                end = np.asarray(t["end"], float)
-                _, R = needle.pose()
-                yield from self._carry(sc, self.lt, (end + 0.03 * UP, R), NOMINAL["back"], label, detour=0.008 * UP)
-            sc.automatic = {}
-        yield from sc.hold(0.2, 2 * n_points - 1)
 
     def arc_lt(self, needle: _Needle) -> float:
         return needle.arc - PHI_LT_FROM_TIP
@@ -359,16 +259,3 @@ class _Performance:
         psi_b (the needle is first put on that circle exactly, from where it really is)."""
         yield from sc.follow({arm: self._turn_path(needle, arm, i, psi_a, psi_b)}, sc.op.duration(nominal), label,
                              max_turn=np.deg2rad(5.0))
-
-    def _insert(self, sc: Script, scene: Scene, needle: _Needle, i: int, psi0: float, label: int) -> Iterator[Command]:
-        det = next(p for p in scene.proxies if isinstance(p, NeedlePassDetector))
-        for attempt in range(2):
-            n_before = len(det.passed)
-            yield from self._turn(sc, needle, self.rt, i, psi0, PSI_END, NOMINAL["insert"], label)
-            yield from sc.hold(0.05, label)
-            if len(det.passed) > n_before and det.passed[-1] == i:
-                return
-            # the detector did not see it: back the needle out and drive it again
-            yield from self._turn(sc, needle, self.rt, i, PSI_END, psi0, 0.6 * NOMINAL["insert"], label)
-            self._measure_grip(scene, needle, self.rt)
-        raise OracleFailure(f"{scene.name}: the needle did not pass through suture point {i}")
