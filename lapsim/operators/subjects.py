@@ -75,13 +75,15 @@ SUBJECTS: dict[str, SubjectProfile] = {
 #: 20 +- 6 s and 2339 cm at the expert-derived proficiency level; Judkins 2009), idle more (D'Angelo
 #: 2015), make about 2.8 times the errors (retries) of experts (Vedula 2016: 2.84 against 1.00 per knot)
 #: and hold less steadily (experienced otosurgeons position more accurately, PMC4814076). Novice times
-#: are kept at about twice the expert's so that every performance still fits the tasks' time limits.
+#: are kept under twice the expert's so that a performance still fits the tasks' time limits: the
+#: physical running suture takes the expert about 76 s of its 150 s, and a tempo of 1.6 (or a roll that
+#: wanders 1.8 deg) failed it 4 times in 6 (time-outs, a tear, a hole off its mark; docs/operators.md).
 SKILL_LEVELS: tuple[str, ...] = ("novice", "intermediate", "expert")
 SUBJECTS.update({
-    "novice": SubjectProfile("novice", tempo_mean=1.6, tempo_sd=0.12, duration_sd=0.20, warp_strength=0.5,
+    "novice": SubjectProfile("novice", tempo_mean=1.35, tempo_sd=0.12, duration_sd=0.20, warp_strength=0.5,
                              path_dev_mm=6.0, angle_dev_deg=7.0, tremor_mm=0.20, jaw_timing_sd=0.25,
                              hesitation_rate=0.6, hesitation_s=(1.0, 3.0), failed_grasp_rate=0.30,
-                             swing_scale=1.5, drift_mm=1.7, roll_drift_deg=1.8, roll_speed_deg_s=120.0),
+                             swing_scale=1.5, drift_mm=1.7, roll_drift_deg=1.4, roll_speed_deg_s=120.0),
     "intermediate": SubjectProfile("intermediate", tempo_mean=1.25, tempo_sd=0.10, duration_sd=0.14,
                                    warp_strength=0.4, path_dev_mm=4.5, angle_dev_deg=5.0, tremor_mm=0.16,
                                    jaw_timing_sd=0.15, hesitation_rate=0.3, hesitation_s=(0.5, 1.8),
