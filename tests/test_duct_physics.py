@@ -395,3 +395,76 @@ def test_the_gallbladder_wall_is_a_rounded_face_standing_out_toward_the_instrume
         assert (mid - c[0]) @ n == pytest.approx(bulge, abs=1e-9)
     with pytest.raises(LapsimError, match="bulge"):
         build_clip_deployment(wall_bulge=0.5)
+
+
+def _wall_rest_grid(**kw):
+    ss = build_clip_deployment(**kw)
+    m = ss.spec.compile()
+    d = mujoco.MjData(m)
+    mujoco.mj_kinematics(m, d)
+    h = ss.tissue["membrane"]
+    nu, nv = h.shape
+    return np.array([d.xpos[m.body(b).id] for b in h.vertex_bodies]).reshape(nv, nu, 3)
+
+
+def test_the_gallbladder_wall_has_a_rounded_border():
+    """The default wall's border vertices lie on one ellipse (its semi-axes read off the four mid-edge
+    vertices, in the border's plane), its corners at the ellipse's 45 degree points; the rectangular
+    outline puts the corners at |x/a| = |y/b| = 1, off that ellipse."""
+    for outline, corner_coord in (("ellipse", 1.0 / np.sqrt(2.0)), ("rectangle", 1.0)):
+        P = _wall_rest_grid(wall_outline=outline)
+        nv, nu = P.shape[:2]
+        left, right = P[nv // 2, 0], P[nv // 2, -1]
+        bottom, top = P[0, nu // 2], P[-1, nu // 2]
+        centre = 0.25 * (left + right + bottom + top)
+        ex, ey = right - centre, top - centre
+        a, b = np.linalg.norm(ex), np.linalg.norm(ey)
+        ex, ey = ex / a, ey / b
+        assert abs(ex @ ey) < 1e-9  # the mid-edge vertices span the two axes
+        border = np.concatenate([P[0], P[-1], P[:, 0], P[:, -1]])
+        x, y = (border - centre) @ ex / a, (border - centre) @ ey / b
+        if outline == "ellipse":
+            np.testing.assert_allclose(x * x + y * y, 1.0, atol=1e-9)
+        for c in (P[0, 0], P[0, -1], P[-1, 0], P[-1, -1]):
+            np.testing.assert_allclose(np.abs([(c - centre) @ ex / a, (c - centre) @ ey / b]), corner_coord, atol=1e-9)
+    with pytest.raises(LapsimError, match="outline"):
+        build_clip_deployment(wall_outline="star")
+    with pytest.raises(LapsimError, match="foundation"):
+        build_clip_deployment(wall_foundation=-1.0)
+
+
+def test_a_pressed_wall_point_gives_way_then_springs_back():
+    """A 0.3 N push into the organ on the wall's middle vertex dents it by more than 3 mm and by no more
+    than the push over its own foundation spring (F / k: the inextensible edges to its neighbours only
+    stiffen it); let go, it returns within 0.5 mm of where it rested. Without the foundation the dome
+    snaps through and the dent stays (more than 2 mm when let go)."""
+    from lapsim.sim.scenes.laptrainer_tasks import WALL_FOUNDATION
+
+    force = 0.3
+
+    def press(**kw):
+        rig = Rig(build_clip_deployment(**kw))
+        body = rig.m.body(rig.ss.tissue["hold_body"]).id
+        h = rig.ss.tissue["membrane"]
+        nu, nv = h.shape
+        corner = [rig.m.body(h.vertex_bodies[k]).id for k in (0, nu - 1, (nv - 1) * nu)]
+        rig.run(1.0)
+        c = rig.d.xpos[corner]
+        n = np.cross(c[1] - c[0], c[2] - c[0])
+        n /= np.linalg.norm(n)
+        if n @ (rig.d.site_xpos[rig.m.site("left/rcm").id] - c[0]) < 0:
+            n = -n  # toward the instruments
+        rest = rig.d.xpos[body].copy()
+        rig.d.xfrc_applied[body, :3] = -force * n
+        rig.run(1.0)
+        pressed = rig.d.xpos[body].copy()
+        rig.d.xfrc_applied[body, :3] = 0.0
+        rig.run(2.0)
+        assert rig.warnings() == 0
+        return (rest - pressed) @ n, np.linalg.norm(rig.d.xpos[body] - rest)
+
+    depth, back = press()
+    assert 3e-3 < depth <= force / WALL_FOUNDATION + 2e-4
+    assert back < 5e-4
+    _, dent = press(wall_foundation=0.0)
+    assert dent > 2e-3

@@ -473,7 +473,8 @@ class BoundMembrane:
 def add_membrane(spec: mujoco.MjSpec, name: str, origin, u_axis, v_axis, size=(0.05, 0.04), *,
                  shape=(6, 6), pinned=("v1",), anchor_body: str = "world", mass: float = 0.03,
                  thickness: float = 0.003, damping: float = 0.01, armature_ratio: float = 3.0, solref=(0.01, 1.0),
-                 solimp=(0.95, 0.99, 0.001, 0.5, 2.0), rgba=_MEMBRANE_RGBA, bulge: float = 0.0) -> MembraneHandles:
+                 solimp=(0.95, 0.99, 0.001, 0.5, 2.0), rgba=_MEMBRANE_RGBA, bulge: float = 0.0,
+                 outline: str = "rectangle", foundation: float = 0.0) -> MembraneHandles:
     """Add a rectangular membrane: a ``shape = (nu, nv)`` grid spanning ``size = (width, height)`` from
     ``origin`` along the unit directions ``u_axis`` and ``v_axis`` (world coordinates).
 
@@ -485,12 +486,25 @@ def add_membrane(spec: mujoco.MjSpec, name: str, origin, u_axis, v_axis, size=(0
     rounded rest shape, a dome like the face of an organ: each vertex is moved along ``u x v`` by
     ``bulge sin(pi i / (nu - 1)) sin(pi j / (nv - 1))``, so the border stays in the plane and the middle
     stands out by ``bulge`` (the flex takes its rest lengths from these positions).
+
+    ``outline``: ``"rectangle"`` (default) or ``"ellipse"``: the grid is mapped onto the ellipse inscribed
+    in the rectangle (the square-to-disc map ``x = s sqrt(1 - t^2 / 2)``, ``y = t sqrt(1 - s^2 / 2)`` on
+    ``s, t`` in [-1, 1]), so the border rows and columns lie on the ellipse and the corners at its 45
+    degree points: the same grid and topology with a rounded border.
+
+    ``foundation`` (N/m, default 0: none): a spring on each free vertex's three slides pulling it back to
+    its rest position, the organ's content under its wall (a Winkler foundation): a pressed or pulled
+    point moves and springs back when let go. Passive and linear, no constraint rows.
     """
     nu, nv = (int(shape[0]), int(shape[1]))
     if not np.isfinite(bulge) or abs(bulge) > 0.5 * max(size):
         raise LapsimError(f"membrane {name!r}: bulge must be finite and at most half the membrane's size, got {bulge}")
     if nu < 2 or nv < 2:
         raise LapsimError(f"membrane {name!r}: shape must be at least 2x2, got {shape}")
+    if outline not in ("rectangle", "ellipse"):
+        raise LapsimError(f"membrane {name!r}: outline must be 'rectangle' or 'ellipse', got {outline!r}")
+    if not np.isfinite(foundation) or foundation < 0:
+        raise LapsimError(f"membrane {name!r}: foundation (N/m) must be a non-negative number, got {foundation}")
     bad = [e for e in pinned if e not in _EDGES]
     if bad:
         raise LapsimError(f"membrane {name!r}: unknown pinned edge {bad[0]!r}; use {', '.join(_EDGES)}")
@@ -512,15 +526,23 @@ def add_membrane(spec: mujoco.MjSpec, name: str, origin, u_axis, v_axis, size=(0
     names, free, fixed = [], [], []
     for j in range(nv):
         for i in range(nu):
-            p = origin + u * size[0] * i / (nu - 1) + v * size[1] * j / (nv - 1)
+            a, b = i / (nu - 1), j / (nv - 1)
+            if outline == "ellipse":
+                sa, sb = 2.0 * a - 1.0, 2.0 * b - 1.0
+                a = 0.5 * (1.0 + sa * np.sqrt(1.0 - 0.5 * sb * sb))
+                b = 0.5 * (1.0 + sb * np.sqrt(1.0 - 0.5 * sa * sa))
+            p = origin + u * size[0] * a + v * size[1] * b
             p = p + normal * bulge * np.sin(np.pi * i / (nu - 1)) * np.sin(np.pi * j / (nv - 1))
             vname = f"{name}/v{i}_{j}"
             if is_pinned[j][i]:
                 anchor.add_body(name=vname, pos=list(geometry.frame_points(bpos, brot, p)))
                 fixed.append(vname)
             else:
-                _add_vertex_body(spec, vname, p, vmass, 0.0, armature_ratio * vmass, thickness * 0.5, rgba,
-                                 collide=False)
+                body = _add_vertex_body(spec, vname, p, vmass, 0.0, armature_ratio * vmass, thickness * 0.5, rgba,
+                                        collide=False)
+                if foundation > 0:
+                    for joint in body.joints:  # qpos 0 is the rest position (world-aligned slides)
+                        joint.stiffness = [float(foundation), 0.0, 0.0]
                 free.append(vname)
             names.append(vname)
     elem = []

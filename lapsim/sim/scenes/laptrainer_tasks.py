@@ -19,7 +19,8 @@ Options of both builders:
   ``seed`` the anatomy and duct end points are moved by independent uniform offsets in
   ``[-jitter, jitter]`` per coordinate (``jitter`` defaults to 5 mm when a seed is given; ``jitter``
   without a seed uses seed 0), so replays can be tested on perturbed scenes.
-- ``n_vertices``: free vertices of the duct (default 14, 4 mm apart).
+- ``n_vertices``: free vertices of the duct (default 14 in tissue division, 4 mm apart; 10 in clip
+  deployment, :data:`CLIP_DUCT_VERTICES`).
 - ``duct_bending``: the duct's flexural rigidity EI (N m^2; default
   :data:`lapsim.sim.tissue.DUCT_BENDING`, the documented value; None for a duct that bends freely), see
   :func:`lapsim.sim.tissue.add_duct`.
@@ -85,6 +86,16 @@ CYSTIC_ARTERY_RADIUS = 0.0009
 #: the physical cystic artery's mass (kg): a 45 mm vessel of 1.8 mm diameter filled with blood is
 #: 0.11 g; 1 g keeps its 8 vertices' inertia (with armature) well-conditioned against the 2 ms step
 _ARTERY_MASS = 0.001
+#: free vertices of the physical cystic artery (9 mm links over its 45 mm)
+ARTERY_VERTICES = 4
+#: free vertices of the clip scene's duct (3.4-4 mm links): fewer than tissue division's 14 for speed;
+#: the clip sits on a vertex within half a link (2 mm) of where it closes
+CLIP_DUCT_VERTICES = 10
+#: the grasped gallbladder wall's border: rounded (``tissue.add_membrane``'s ``outline``)
+WALL_OUTLINE = "ellipse"
+#: the spring (N/m per vertex and axis) that holds each free wall vertex to its rest place: the bile-filled
+#: organ under its wall; a pressed point springs back (``tissue.add_membrane``'s ``foundation``)
+WALL_FOUNDATION = 20.0
 _ARTERY_RGBA = (0.75, 0.14, 0.11, 1.0)
 #: common bile duct radius (7 mm diameter)
 CBD_RADIUS = 0.0035
@@ -179,6 +190,18 @@ def _robot(left_tool: str, right_tool: str) -> tuple[mujoco.MjSpec, np.ndarray, 
     _add_materials(spec)
     origin, rot = _task_frame(spec)
     return spec, origin, rot
+
+
+def _speed_up(spec: mujoco.MjSpec) -> None:
+    """Cheaper steps for the clip scene without a change of its physics' model: the tissue never
+    reaches the box trainer's floor under the platform, so the floor collides with the instruments only
+    (contype 0: the tissue's conaffinity 1 no longer selects it); and the constraint islands are not
+    computed (one island holds the wall, duct and artery anyway, and the solver's result is the same)."""
+    floor = spec.geom("floor")
+    if floor is not None:
+        floor.contype = 0
+        floor.conaffinity = 1
+    spec.option.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_ISLAND)
 
 
 def _anatomy_geom(body: mujoco.MjsBody, **kw) -> None:
@@ -292,21 +315,25 @@ def build_tissue_division(seed: int | None = None, jitter: float | None = None, 
                      "left grasper holds, right scissors divide", tissue=info)
 
 
-def build_clip_deployment(seed: int | None = None, jitter: float | None = None, n_vertices: int = 14,
+def build_clip_deployment(seed: int | None = None, jitter: float | None = None,
+                          n_vertices: int = None,
                           membrane_shape: tuple[int, int] = (5, 5), n_clips: int = 1,
                           clip_zone: tuple[float, float] = (0.35, 0.65),
                           duct_bending: float | None = tissue.DUCT_BENDING,
                           clip_squeeze: float | None = proxies.CLIP_SQUEEZE, artery: bool = True,
-                          wall_bulge: float = WALL_BULGE) -> SceneSpec:
+                          wall_bulge: float = WALL_BULGE, artery_vertices: int = ARTERY_VERTICES,
+                          wall_outline: str = WALL_OUTLINE, wall_foundation: float = WALL_FOUNDATION) -> SceneSpec:
     """``laptrainer_clip_deployment``: gallbladder wall membrane (``membrane_shape`` vertices, pinned to
     the liver along its top and left edges) and the duct from its lower right corner to the base; left
     grasper (grasp proxy on the membrane and duct), right clip applier with ``n_clips`` clips; the duct
     between normalised arc lengths ``clip_zone`` (from the gallbladder end) is marked blue."""
+    n_vertices = CLIP_DUCT_VERTICES if n_vertices is None else n_vertices
     lo, hi = (float(clip_zone[0]), float(clip_zone[1]))
     if not 0.0 <= lo < hi <= 1.0:
         raise LapsimError(f"scene option clip_zone must satisfy 0 <= start < end <= 1, got {clip_zone}")
     offset = _rng_offsets(seed, jitter)
     spec, origin, rot = _robot("grasper", "clip_applier")
+    _speed_up(spec)
 
     def world(p_task) -> np.ndarray:
         return origin + rot @ np.asarray(p_task, dtype=float)
@@ -322,7 +349,8 @@ def build_clip_deployment(seed: int | None = None, jitter: float | None = None, 
                   rgba=[1, 1, 1, 1], material="liver")
     membrane = tissue.add_membrane(spec, "gallbladder_wall", corner, u_axis, v_axis, size=(width, height),
                                    shape=membrane_shape, pinned=("v1", "u0"), anchor_body="liver",
-                                   rgba=_MEMBRANE_RGBA, bulge=wall_bulge)
+                                   rgba=_MEMBRANE_RGBA, bulge=wall_bulge, outline=wall_outline,
+                                   foundation=wall_foundation)
     nu, nv = membrane.shape
     # the wall drawn with the gallbladder's own material (texture coordinates over its grid)
     wall = spec.flex(membrane.flex)
@@ -330,7 +358,7 @@ def build_clip_deployment(seed: int | None = None, jitter: float | None = None, 
     wall.rgba = [1.0, 1.0, 1.0, 1.0]
     wall.texcoord = [c for j in range(nv) for i in range(nu) for c in (i / (nu - 1), j / (nv - 1))]
     neck_body = membrane.vertex_bodies[nu - 1]  # row 0 (bottom), last column (right): a free vertex
-    neck = corner + u_axis * width
+    neck = np.asarray(spec.body(neck_body).pos, dtype=float)
     base_top = world((0.027, -0.01, 0.022)) + offset()
     base = _add_base(spec, base_top, float(origin[2]))
     duct = tissue.add_duct(spec, "duct", neck + rot @ np.array([0.002, 0.0, -0.002]),
@@ -350,7 +378,7 @@ def build_clip_deployment(seed: int | None = None, jitter: float | None = None, 
     artery_b = base_top + rot @ np.array([-0.012, 0.006, 0.01])
     vessel = None
     if artery:  # a physical vessel from the gallbladder wall (neck vertex) to a fixed point
-        vessel = tissue.add_duct(spec, "artery", artery_a, artery_b, anchor_a=neck_body, n_vertices=8,
+        vessel = tissue.add_duct(spec, "artery", artery_a, artery_b, anchor_a=neck_body, n_vertices=artery_vertices,
                                  radius=CYSTIC_ARTERY_RADIUS, mass=_ARTERY_MASS, rgba=_ARTERY_RGBA)
     targets = membrane.free_vertex_bodies + duct.vertex_bodies
     grasp = proxies.add_grasp(spec, "left", targets)
