@@ -180,8 +180,8 @@ def _rho(x, y):
 def test_assess_with_skill_levels(jigsaws, tmp_path, capsys):
     from lapsim.cli import main
     out = tmp_path / "report.json"
-    assert main(["assess", str(jigsaws["ref"]), str(jigsaws["trainee"]), "--fast", "--skill", str(jigsaws["meta"]),
-                 "--out", str(out)]) == 0
+    assert main(["assess", str(jigsaws["ref"]), str(jigsaws["trainee"]), "--fast", "--centre", "--skill",
+                 str(jigsaws["meta"]), "--out", str(out)]) == 0
     printed = capsys.readouterr().out
     assert "Spearman(level)" in printed and "completion_time" in printed
     report = json.loads(out.read_text())
@@ -206,6 +206,33 @@ def test_assess_with_skill_levels(jigsaws, tmp_path, capsys):
     # the imported logs have no clutch or events: absent, never zero
     m = runs[0]["metrics"]
     assert m.get("clutch_uses", {}).get("value") is None and m.get("error_events", {}).get("value") is None
+
+
+def test_centre_removes_the_setup_offset(jigsaws):
+    """A trainee set moved 3 cm (another session's setup) scores exactly as where it was once both sides are
+    centred; without centring the move shows in the DTW distance, and the standard metrics never see it."""
+    import copy
+    import dataclasses
+
+    from lapsim.demos import load_set
+    from lapsim.learn.assessment import Assessor
+    from lapsim.learn.assessment_skill import centre_runs
+
+    ref, tr = load_set(jigsaws["ref"]), load_set(jigsaws["trainee"])
+    tr.demos = tr.demos[:1] + tr.demos[-1:]  # an expert of another subject and a novice
+    moved = copy.copy(tr)
+    moved.demos = [dataclasses.replace(d, tip_pos=np.asarray(d.tip_pos) + [0.03, -0.01, 0.02]) for d in tr.demos]
+    kw = dict(folds=2, n_components=4, dtw_samples=60, recognizer=False)
+    centred = Assessor(centre_runs(ref), **kw)
+    a, b = centred.assess(centre_runs(tr))["runs"], centred.assess(centre_runs(moved))["runs"]
+    for x, y in zip(a, b):
+        assert y["score"] == pytest.approx(x["score"], abs=1e-9)
+    plain = Assessor(ref, **kw)
+    p, q = plain.assess(tr)["runs"], plain.assess(moved)["runs"]
+    for x, y in zip(p, q):
+        assert y["metrics"]["dtw_distance"]["value"] > x["metrics"]["dtw_distance"]["value"] + 0.01
+        for key in ("completion_time", "path_length.left", "idle_time", "log_jerk.right"):
+            assert y["metrics"][key]["value"] == pytest.approx(x["metrics"][key]["value"], rel=1e-9)
 
 
 def _import(args, tmp_path, capsys):

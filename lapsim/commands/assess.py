@@ -39,6 +39,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-recognizer", action="store_true", help="leave out the recognizer's likelihood")
     p.add_argument("--rrd", metavar="FILE.rrd", help="write a Rerun recording: each run beside the expert model "
                    "and its deviation over time")
+    p.add_argument("--centre", action="store_true", help="move every run (reference and trainee) so that its mean "
+                   "tip position is at the origin before the model-based metrics: for logs of robots set up in "
+                   "different places (real logs of several sessions); the standard metrics do not change")
     p.add_argument("--skill", metavar="FILE", help="known skill levels of the trainee runs (one a line: run name, "
                    "N/I/E, optional rating such as the GRS; a JIGSAWS meta_file as shipped): prints how the score and "
                    "the completion time alone rank them (Spearman, AUC)")
@@ -94,7 +97,13 @@ def run(args: argparse.Namespace) -> int:
         from lapsim.learn.assessment_skill import read_skill_file
         labels = read_skill_file(args.skill)
     reference, model_file = _reference(args)
+    if args.centre and model_file:
+        raise LapsimError(f"--centre: a model file ({model_file}) was learned on the runs where they were; "
+                          "use the expert runs themselves as REFERENCE")
     trainee = _load(args.trainee, "trainee")
+    if args.centre:
+        from lapsim.learn.assessment_skill import centre_runs
+        reference, trainee = centre_runs(reference), centre_runs(trainee)
     if labels is not None:
         from lapsim.learn.assessment_skill import check_runs
         check_runs(labels, [d.name for d in trainee], args.skill)

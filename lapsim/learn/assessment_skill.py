@@ -15,11 +15,18 @@ commas or spaces; empty lines and lines starting with ``#`` are skipped. Levels:
 - the AUC of novice against expert: the probability that a novice run scores worse than an expert run
   (ties one half).
 
+:func:`centre_runs` (``lapsim assess --centre``) moves every run so that its mean tip position (over its
+samples and arms) is at the origin: logs of several sessions, whose robots were set up in different
+places, then meet the model-based metrics (DTW, GMR) in one frame. Every standard metric is unchanged by a
+translation (path, speed, jerk, idle, economy).
+
 Nothing here imports the simulator.
 """
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 import math
 import re
 from pathlib import Path
@@ -29,7 +36,8 @@ import numpy as np
 
 from lapsim.errors import LapsimError
 
-__all__ = ["LEVELS", "read_skill_file", "spearman", "auc", "skill_agreement", "format_agreement"]
+__all__ = ["LEVELS", "read_skill_file", "check_runs", "spearman", "auc", "skill_agreement", "format_agreement",
+           "centre_runs"]
 
 LEVELS = ("novice", "intermediate", "expert")
 _LEVEL_NAMES = {"n": 0, "novice": 0, "i": 1, "intermediate": 1, "e": 2, "expert": 2}
@@ -150,3 +158,14 @@ def format_agreement(agr: dict[str, Any]) -> str:
         lines.append(f"{key:<16} {cells} {f(g['spearman_level']):>16} {f(g['spearman_rating']):>17} "
                      f"{'-' if not math.isfinite(a) else f'{a:.2f}':>6}")
     return "\n".join(lines)
+
+
+def centre_runs(ds):
+    """A copy of the set whose every run is translated by minus its mean tip position (over samples and arms;
+    the arms keep their positions relative to each other). The arrays of ``ds`` are not changed."""
+    out = copy.copy(ds)
+    out.demos = []
+    for d in ds.demos:
+        p = np.asarray(d.tip_pos, dtype=np.float64)
+        out.demos.append(dataclasses.replace(d, tip_pos=p - p.reshape(-1, 3).mean(axis=0)))
+    return out
