@@ -164,3 +164,32 @@ def test_barycentre_cost_never_rises_and_finds_the_warped_curve():
     for _ in range(3):
         bp = b + 1e-3 * rng.normal(size=b.shape)
         assert sum(path_cost(p, bp, c) for p, c in zip(paths, curves)) > held
+
+
+def test_barycentre_alignment_times_every_sample_and_registers_warped_copies():
+    from lapsim.learn.dtw import barycentre_alignment, sample_rows
+
+    rng = np.random.default_rng(7)
+    s = np.linspace(0.0, 1.0, 300)
+    base = np.stack([np.sin(2 * np.pi * s), s ** 2], axis=1)
+    X, L, T = [], [], []
+    for n in (250, 300, 340):  # warped copies of one curve, two subtasks split at the same place of the curve
+        w = np.linspace(0.0, 1.0, n) ** rng.uniform(0.7, 1.4)
+        x = np.stack([np.interp(w, s, base[:, k]) for k in range(2)], axis=1)
+        X.append(x)
+        L.append((w >= 0.5).astype(int))
+        T.append(np.arange(n) / 100.0)
+    aligned, r, t_ref, lab, times = barycentre_alignment(X, L, T)
+    assert r is None and aligned.shape[0] == 3 and aligned.shape[1] == t_ref.size == lab.size
+    assert np.all(np.diff(lab) >= 0) and set(lab.tolist()) == {0, 1}
+    # registered: the three aligned copies agree with each other far better than unaligned resamplings do
+    spread = np.abs(aligned - aligned.mean(axis=0)).max()
+    u = np.linspace(0, 1, t_ref.size)
+    naive = np.stack([np.stack([np.interp(u, np.linspace(0, 1, len(x)), x[:, k]) for k in range(2)], 1) for x in X])
+    assert spread < 0.25 * np.abs(naive - naive.mean(axis=0)).max()
+    for tm, x in zip(times, X):  # every original sample has a non-decreasing aligned time on the time base
+        assert tm.size == len(x) and np.all(np.diff(tm) >= -1e-12)
+        assert tm[0] == pytest.approx(t_ref[0]) and tm[-1] == pytest.approx(t_ref[-1])
+    V, tt, demo, pos = sample_rows(aligned, t_ref, times, X)
+    assert V.shape == (sum(map(len, X)), 2) and np.array_equal(np.bincount(demo), [len(x) for x in X])
+    assert np.array_equal(pos[demo == 2], np.arange(len(X[2])))

@@ -337,3 +337,20 @@ def test_demoset_adapter():
         GMRModel().fit_demoset(ds, arm="X")
     with pytest.raises(LapsimError):
         GMRModel().fit_demoset(ds, arm="L", space="cartesian")
+
+
+def test_average_reference_fits_every_sample_and_round_trips(tmp_path):
+    from lapsim.learn.gmr import GMRModel
+    from lapsim.learn.metrics import generalization_scores
+    from lapsim.learn.synthetic import make_demonstrations
+
+    s = make_demonstrations(6, 2, 300, seed=11)
+    g = GMRModel(projection="moments", reference="average", primitives="kmeans", n_components=12)
+    g.fit(s.demos, rate=s.rate)
+    assert g.reference_index_ is None and g.labels_.size == sum(len(d) for d in s.demos)  # every sample, once
+    sc = generalization_scores(g.predict()[0], s.demos, s.template)
+    assert sc["relative"] < 1.0 and sc["template_dtw_rmse"] < sc["naive_template_dtw_rmse"], sc
+    g.save(tmp_path / "m.npz")
+    h = GMRModel.load(tmp_path / "m.npz")
+    assert h.reference == "average" and h.reference_index_ is None
+    assert np.allclose(h.predict()[0], g.predict()[0])

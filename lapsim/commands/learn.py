@@ -512,7 +512,8 @@ def _learn_gmr(ds, k, *, arm, space, primitives, pca, seed, timings, want_figure
              "bandwidths": {"h0": model.h0_, "min": float(bw.min()), "median": float(np.median(bw)),
                             "max": float(bw.max())},
              "latent_dim": r["latent_dim"], "explained_variance": r["explained_variance"],
-             "reference_index": model.reference_index_, "reference_demo": ds.demos[model.reference_index_].name,
+             "reference_index": model.reference_index_, "reference_demo": (ds.demos[model.reference_index_].name if model.reference_index_ is not None
+                                                  else "DTW barycentre of every demonstration"),
              "n_samples_aligned": int(model.t_.size), "em_converged": model.converged_,
              "rms": {"metric": "Eq. 14 against the DTW-aligned demonstrations (in-sample)", **rms},
              "stage_timings_s": dict(model.timings_)}

@@ -27,7 +27,7 @@ except ImportError:  # pragma: no cover - exercised only without dtaidistance
     _dtai_dtw = None
     HAVE_DTAIDISTANCE = False
 
-__all__ = ["warping_path", "dtw_cost", "warp_onto", "path_cost", "barycentre", "HAVE_DTAIDISTANCE"]
+__all__ = ["warping_path", "dtw_cost", "warp_onto", "path_cost", "barycentre", "barycentre_alignment", "sample_rows", "HAVE_DTAIDISTANCE"]
 
 
 def _as_series(a, name: str) -> np.ndarray:
@@ -216,3 +216,51 @@ def barycentre(curves, init, *, max_iter: int = 50, tol: float = 1e-4, window: i
                 sums[:, k] += np.bincount(p[:, 0], weights=x[p[:, 1], k], minlength=n)
         b = sums / counts[:, None]
     return best[1], best[2], history, converged
+
+
+def barycentre_alignment(X, L, T, scale=None, window: int | None = None, *, max_iter: int = 30, tol: float = 2e-3):
+    """Per-subtask alignment of every demonstration onto a DTW barycentre of that subtask's segments (the
+    reference is an average, not one demonstration): (aligned (M, N, D), None, time base (N,), labels (N,),
+    sample times). As :func:`lapsim.learn.gmr.align_demonstrations`'s first four, ``aligned`` holds each
+    demonstration resampled onto the barycentre (the mean of its samples matched to each barycentre sample);
+    ``sample times`` gives every original sample of demonstration m its aligned time (T_m,), the time base at
+    the mean barycentre index it is matched to. Each subtask's barycentre starts from the linear-time mean of its
+    segments at their mean length (:func:`barycentre`, on the ``scale``-divided signals); the time base runs at
+    the demonstrations' median step from their mean start; the aligned values are the original ones.
+    """
+    M, D = len(X), X[0].shape[1]
+    s = np.ones(D) if scale is None else np.asarray(scale, dtype=np.float64)
+    blocks, labels, taus = [], [], [[] for _ in range(M)]
+    start = 0
+    for k in np.unique(np.concatenate([np.unique(lab) for lab in L])):
+        segs = [np.asarray(X[m])[np.asarray(L[m]) == k] for m in range(M)]
+        n = max(2, int(round(np.mean([len(g) for g in segs]))))
+        u = np.linspace(0.0, 1.0, n)
+        init = np.mean([np.stack([np.interp(u, np.linspace(0.0, 1.0, len(g)), g[:, d] / s[d]) for d in range(D)],
+                                 axis=1) for g in segs], axis=0)
+        _, paths, _, _ = barycentre([g / s for g in segs], init, max_iter=max_iter, tol=tol, window=window)
+        blocks.append(np.stack([warp_onto(p, g, n) for p, g in zip(paths, segs)]))
+        labels.append(np.full(n, k, dtype=np.asarray(L[0]).dtype))
+        for m, (p, g) in enumerate(zip(paths, segs)):
+            cnt = np.bincount(p[:, 1], minlength=len(g))
+            taus[m].append(start + np.bincount(p[:, 1], weights=p[:, 0].astype(np.float64), minlength=len(g)) / cnt)
+        start += n
+    aligned = np.concatenate(blocks, axis=1)
+    dt = float(np.median([np.median(np.diff(t)) for t in T]))
+    t_ref = float(np.mean([t[0] for t in T])) + dt * np.arange(aligned.shape[1])
+    times = [t_ref[0] + dt * np.concatenate(tk) for tk in taus]
+    return aligned, None, t_ref, np.concatenate(labels), times
+
+
+def sample_rows(aligned, t_ref, times=None, X=None):
+    """The rows a GMR fits: (values (R, D), times (R,), demonstration of each row, position of each row in its
+    demonstration). Without ``times``: the aligned array's M x N samples on the time base (every demonstration
+    weighs the same at every time). With ``times`` (:func:`barycentre_alignment`) and the original demonstrations
+    ``X``: every original sample at its aligned time, so that a demonstration that dwells at a place weighs there
+    as much as it has samples, as the DTW cost counts them."""
+    M, N, D = aligned.shape
+    if times is None:
+        return aligned.reshape(M * N, D), np.tile(t_ref, M), np.repeat(np.arange(M), N), np.tile(np.arange(N), M)
+    return (np.concatenate([np.asarray(x, dtype=np.float64) for x in X]), np.concatenate(times),
+            np.concatenate([np.full(len(t), m) for m, t in enumerate(times)]),
+            np.concatenate([np.arange(len(t)) for t in times]))

@@ -246,7 +246,8 @@ class GMRModel(Estimator):
     PCA dropped stays in the generalized trajectory), ``select_k`` (None: K from the primitives; "bic": K from
     a grid up to ``k_max`` by the Bayesian information criterion of k-means-started EM on [t, latent]; "heldout"
     and "cv": by held-out demonstrations, their log-likelihood or the error of the GMR mean with the
-    one-standard-error rule, docs/learn/defaults.md; the scores per K in ``k_scores_``).
+    one-standard-error rule, docs/learn/defaults.md; the scores per K in ``k_scores_``); ``reference`` ("longest":
+    DTW onto the longest demonstration, the paper's; "average": onto a per-subtask DTW barycentre of the segments).
 
     Fitted attributes (paper's names): ``priors_`` (K,), ``means_`` (K, 1+D) [t, X_s], ``covariances_``
     (K, 1+D, 1+D) in the original space; ``priors_latent_``, ``means_latent_``, ``covariances_latent_``;
@@ -267,6 +268,7 @@ class GMRModel(Estimator):
         "cov": options("total", "eq13"), "em": options("lapsim", "sklearn"), "missing": options("error", "drop"),
         "meanshift": mapping(none=True), "random_state": integer(0, none=True),
         "projection": options("eq9", "moments"), "select_k": options("bic", "heldout", "cv", none=True), "k_max": integer(2),
+        "reference": options("longest", "average"),
     }
     _fitted_arrays = {
         "priors": "priors_", "means": "means_", "covariances": "covariances_", "priors_latent": "priors_latent_",
@@ -286,7 +288,7 @@ class GMRModel(Estimator):
                  reg_covar: float = 1e-6, ridge: float = 1e-9, max_iter: int = 100, tol: float = 1e-3,
                  cov: str = "total", em: str = "lapsim", missing: str = "error", meanshift: dict | None = None, random_state: int = 0,
                  projection: str = "eq9", select_k: str | None = None, k_max: int = 40,
-                 pca_scale: str | None = None):
+                 pca_scale: str | None = None, reference: str = "longest"):
         self.primitives = primitives
         self.n_components = n_components
         self.pca = pca
@@ -309,7 +311,7 @@ class GMRModel(Estimator):
         self.projection = projection
         self.select_k = select_k
         self.k_max = k_max
-        self.pca_scale = pca_scale
+        self.pca_scale, self.reference = pca_scale, reference
 
     def _check_param_combination(self) -> None:
         if self.select_k is not None and self.n_components is not None:
@@ -373,11 +375,11 @@ class GMRModel(Estimator):
 
         # 1. alignment
         t1 = _time.perf_counter()
-        aligned, r, t_ref, ref_lab = align_demonstrations(X, L, T, scale=scale, window=self.dtw_window)
+        align = align_demonstrations if self.reference == "longest" else _dtw.barycentre_alignment
+        aligned, r, t_ref, ref_lab, *times = align(X, L, T, scale=scale, window=self.dtw_window)
         timings["dtw"] = _time.perf_counter() - t1
         M, N, _ = aligned.shape
-        Ts = aligned.reshape(M * N, D)
-        tt = np.tile(t_ref, M)
+        Ts, tt, *self._rows = _dtw.sample_rows(aligned, t_ref, *(times + [X] if times else []))
 
         # 2. PCA (on standardized signals, or with pca_scale="covariance" on the centred data in its units)
         t2 = _time.perf_counter()
@@ -487,7 +489,7 @@ class GMRModel(Estimator):
         self.explained_variance_ratio_ = evr
         self.t_ = t_ref
         self.ref_labels_ = ref_lab
-        self.reference_index_ = int(r)
+        self.reference_index_ = None if r is None else int(r)
         self.aligned_ = aligned
         self.labels_ = labels_pts
         self.converged_ = bool(gm.converged_)
@@ -553,10 +555,9 @@ class GMRModel(Estimator):
         The chosen K is refitted on every sample. Returns (labels, K, bandwidths, fitted mixture), or None where
         no K of the grid can be fitted (a set too small: K then comes from the primitives, as without select_k)."""
         n, p = data.shape
-        N = n // M
-        demo = np.repeat(np.arange(M), N)
+        demo, pos = self._rows  # rows demonstration-major (_dtw.sample_rows)
         stride = max(1, int(math.ceil(n / 12000.0)))
-        keep = (np.tile(np.arange(N), M) % stride) == 0
+        keep = (pos % stride) == 0
         sub, sub_demo = data[keep], demo[keep]
         F = min(3, M)
         loglik = self.select_k == "heldout"
