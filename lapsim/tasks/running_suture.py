@@ -169,14 +169,17 @@ class _GivingWay:
     away once the needle spanned the incision (measured, seed 30 at stitch 2: the turn grew by 0.1 rad/s
     while the twist it answered stayed near 2 mN m, since the needle held in both halves cannot follow
     it, and the turn of the real tool about the needle's centre loaded the hinge in the needle's plane
-    to the 3 N tear in 1 s; 7 of the 11 failures of 50 seeds were such tears as the tail was turned out). It gives way to the change of the load since the puncture, not
+    to the 3 N tear in 1 s; 7 of the 11 failures of 50 seeds, reported as the LT turned the tail out,
+    were such tears after the exit). It gives way to the change of the load since the puncture, not
     to the load itself: the tip went in pressing the entry tile down 0.7 mm at 0.7 N, and a hand that
     let the tile spring back would lift the needle's arc by as much and bring it out 1-3 mm past its exit
     mark. The tool that holds the needle also gives way, with the same ``YIELD_FORCE``, to the pad
     pushing on it (a tool pressed into the tiles drags the hinge down with them, and giving way to the
     hinge alone would press it further). So the hand's slow drift and the wander of its roll, which
-    a rigid grip would pass on to the tissue, do not pull the stitch toward a tear. Once the needle is
-    out, the offsets fade out over ``YIELD_FADE`` s."""
+    a rigid grip would pass on to the tissue, do not pull the stitch toward a tear. Before the
+    puncture, while the RT drives the tip to the entry (``perf.aim``), it keeps the needle's centre on
+    the planned circle's centre instead (``AIM_GAIN`` of the error per period, at most ``YIELD_STEP``).
+    Once the needle is out, the offsets fade out over ``YIELD_FADE`` s."""
 
     def __init__(self, perf: "_PadPerformance"):
         self.perf = perf
