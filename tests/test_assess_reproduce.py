@@ -92,3 +92,22 @@ def test_a_tiny_run_records_and_prints_the_figures(tmp_path, capsys):
         assert f["runs"] - f["failed"] == 1
         assert len(t["scores"][lv]) == len(t["times"][lv]) == f["runs"] - f["unscored"]
     assert sorted(p.name for p in (tmp_path / "work" / "tissue_division").iterdir()) == ["S2", "S3", "reference_S2"]
+
+
+def test_spearman_gain_bootstrap():
+    """The score's advantage over time: none when the score is the time; clear when the score is the level
+    itself and the time is unrelated noise; the same seed gives the same interval."""
+    from lapsim.commands.reproduce.assess import spearman_gain
+    rng = np.random.default_rng(3)
+    levels = ["novice", "intermediate", "expert"]
+    times = {lv: list(rng.normal(50, 10, 10)) for lv in levels}
+    same = spearman_gain(times, times, levels, n_boot=200)
+    assert same["diff"] == 0.0 and same["ci95"] == [0.0, 0.0] and same["p_not_better"] == 1.0
+    scores = {lv: list(10.0 * (2 - k) + rng.normal(0, 1, 10)) for k, lv in enumerate(levels)}
+    g = spearman_gain(scores, times, levels, n_boot=300)
+    r = [k for k in range(3) for _ in range(10)]
+    s = sum((scores[lv] for lv in levels), [])
+    t = sum((times[lv] for lv in levels), [])
+    assert g["diff"] == pytest.approx(spearman(s, r) - spearman(t, r))
+    assert g["ci95"][1] < 0 and g["p_not_better"] == 0.0 and g["n_runs"] == 30
+    assert spearman_gain(scores, times, levels, n_boot=300) == g

@@ -82,6 +82,34 @@ def level_figures(values: dict[str, list[float]], levels: Sequence[str]) -> dict
             "auc": auc(values.get(levels[0], []), values.get(levels[-1], []))}
 
 
+def spearman_gain(scores: dict[str, list], times: dict[str, list], levels: Sequence[str], *, n_boot: int = 2000,
+                  seed: int = 0) -> dict:
+    """Whether the score ranks skill better than completion time alone: d = rho(score, level) - rho(time,
+    level) (negative: the score's correlation is the stronger, both being negative for a measure that
+    ranks skill), with a paired bootstrap over the runs (``n_boot`` resamples of the runs with replacement,
+    both measures of a run kept together; seeded) for its 95 % interval and the share of resamples with
+    d >= 0 (``p_not_better``)."""
+    s, t, r = [], [], []
+    for k, lv in enumerate(levels):
+        for a, b in zip(scores.get(lv, []), times.get(lv, [])):
+            if a is not None and b is not None and math.isfinite(a) and math.isfinite(b):
+                s.append(a), t.append(b), r.append(k)
+    s, t, r = np.asarray(s, float), np.asarray(t, float), np.asarray(r, float)
+    d0 = spearman(s, r) - spearman(t, r)
+    if not math.isfinite(d0):
+        return {"diff": math.nan, "ci95": [math.nan, math.nan], "p_not_better": math.nan, "n_runs": int(s.size)}
+    rng = np.random.default_rng(seed)
+    ds = []
+    for _ in range(int(n_boot)):
+        i = rng.integers(0, s.size, s.size)
+        d = spearman(s[i], r[i]) - spearman(t[i], r[i])
+        if math.isfinite(d):
+            ds.append(d)
+    ds = np.asarray(ds)
+    return {"diff": float(d0), "ci95": [float(np.percentile(ds, 2.5)), float(np.percentile(ds, 97.5))],
+            "p_not_better": float(np.mean(ds >= 0)), "n_runs": int(s.size)}
+
+
 def _meets(fig: dict) -> bool:
     rho, a = fig["spearman"], fig["auc"]
     return math.isfinite(rho) and rho <= -TARGET_RHO and math.isfinite(a) and a >= TARGET_AUC
@@ -127,7 +155,7 @@ def assess_task(task: str, sets: dict[str, Path], reference: Path, levels: Seque
     s, t = level_figures(scores, levels), level_figures(times, levels)
     return {"task": task, "reference": str(reference), "n_reference": len(ref), "score": s, "time": t,
             "grades": grades, "scores": scores, "times": times, "failures": failed, "meets_target": _meets(s),
-            "time_meets_target": _meets(t)}
+            "time_meets_target": _meets(t), "gain": spearman_gain(scores, times, levels)}
 
 
 def run_experiment(tasks: Sequence[str], levels: Sequence[str], reference_subject: str, n: int, reference_n: int,
@@ -166,6 +194,14 @@ def format_results(results: list[dict], levels: Sequence[str], reference_subject
                           for lv, f in r["failures"].items() if f["failed"] or f["unscored"])
         if fails:
             lines.append(f"{'':<16} runs that failed the task: {fails}")
+        g = r.get("gain")
+        if g and math.isfinite(g["diff"]):
+            lo, hi = g["ci95"]
+            verdict = ("the score ranks skill better than time alone" if hi < 0 else
+                       "not shown to rank skill better than time alone" if lo < 0 else
+                       "time alone ranks skill at least as well")
+            lines.append(f"{'':<16} Spearman(score) - Spearman(time) = {g['diff']:+.2f} (95 % paired bootstrap "
+                         f"over the {g['n_runs']} runs: {lo:+.2f} to {hi:+.2f}): {verdict}")
     ok = [r["task"] for r in results if r["meets_target"]]
     miss = [r["task"] for r in results if not r["meets_target"]]
     lines.append(f"target met by the score on {len(ok)} of {len(results)} task(s)"
