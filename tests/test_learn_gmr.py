@@ -354,3 +354,20 @@ def test_average_reference_fits_every_sample_and_round_trips(tmp_path):
     h = GMRModel.load(tmp_path / "m.npz")
     assert h.reference == "average" and h.reference_index_ is None
     assert np.allclose(h.predict()[0], g.predict()[0])
+
+
+def test_split_in_time_gives_a_revisited_place_two_primitives():
+    from lapsim.learn.gmr import GMRModel
+
+    # out and back: the withdrawal revisits the approach's poses, so mean shift sees one mode for both
+    rng = np.random.default_rng(3)
+    demos = []
+    for _ in range(6):
+        s = np.linspace(0.0, 1.0, 300)
+        x = np.stack([np.sin(np.pi * s), 0.3 * np.sin(np.pi * s) ** 2], axis=1) + rng.normal(0, 0.01, (300, 2))
+        demos.append(x)
+    plain = GMRModel(primitives="fixed", bandwidth=0.6).fit(demos, rate=100.0)
+    split = GMRModel(primitives="fixed", bandwidth=0.6, split_in_time=True).fit(demos, rate=100.0)
+    assert split.K_ > plain.K_
+    err = [np.sqrt(np.mean((m.predict()[0][None] - m.aligned_) ** 2)) for m in (plain, split)]
+    assert err[1] < 0.7 * err[0], err

@@ -137,3 +137,14 @@ def test_predict_and_bad_input():
         AdaptiveMeanShift(bandwidth=1.0, seeding="bogus").fit(X)
     with pytest.raises(LapsimError):
         AdaptiveMeanShift(bandwidth=1.0).predict(X)
+
+
+def test_split_in_time_cuts_a_mode_visited_twice():
+    from lapsim.learn.meanshift import split_in_time
+
+    t = np.r_[np.linspace(0, 1, 50), np.linspace(1, 2, 50), np.linspace(2, 3, 50)]
+    labels = np.r_[np.zeros(50), np.ones(50), np.zeros(50)].astype(int)  # mode 0 at the start and at the end
+    out = split_in_time(labels, t)
+    assert np.unique(out).size == 3
+    assert np.unique(out[:50]).size == 1 and np.unique(out[100:]).size == 1 and out[0] != out[-1]
+    assert np.array_equal(split_in_time(np.zeros(150, int), t), np.zeros(150))  # one contiguous mode stays one

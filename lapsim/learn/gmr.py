@@ -16,7 +16,7 @@ from lapsim.learn import dtw as _dtw
 from lapsim.learn.adapters import demoset_arrays
 from lapsim.learn.base import Estimator, boolean, integer, mapping, options, real
 from lapsim.learn.bandwidth import latent_bandwidth
-from lapsim.learn.meanshift import AdaptiveMeanShift
+from lapsim.learn.meanshift import AdaptiveMeanShift, split_in_time
 from lapsim.learn.sequences import check_demonstrations
 
 __all__ = ["GMRModel", "gmr_predict", "align_demonstrations", "USER_DEFAULTS"]
@@ -247,7 +247,8 @@ class GMRModel(Estimator):
     a grid up to ``k_max`` by the Bayesian information criterion of k-means-started EM on [t, latent]; "heldout"
     and "cv": by held-out demonstrations, their log-likelihood or the error of the GMR mean with the
     one-standard-error rule, docs/learn/defaults.md; the scores per K in ``k_scores_``); ``reference`` ("longest":
-    DTW onto the longest demonstration, the paper's; "average": onto a per-subtask DTW barycentre of the segments).
+    DTW onto the longest demonstration, the paper's; "average": onto a per-subtask DTW barycentre of the segments);
+    ``split_in_time`` (cut every mean-shift mode into pieces contiguous in time, ``meanshift.split_in_time``).
 
     Fitted attributes (paper's names): ``priors_`` (K,), ``means_`` (K, 1+D) [t, X_s], ``covariances_``
     (K, 1+D, 1+D) in the original space; ``priors_latent_``, ``means_latent_``, ``covariances_latent_``;
@@ -268,7 +269,7 @@ class GMRModel(Estimator):
         "cov": options("total", "eq13"), "em": options("lapsim", "sklearn"), "missing": options("error", "drop"),
         "meanshift": mapping(none=True), "random_state": integer(0, none=True),
         "projection": options("eq9", "moments"), "select_k": options("bic", "heldout", "cv", none=True), "k_max": integer(2),
-        "reference": options("longest", "average"),
+        "reference": options("longest", "average"), "split_in_time": boolean(),
     }
     _fitted_arrays = {
         "priors": "priors_", "means": "means_", "covariances": "covariances_", "priors_latent": "priors_latent_",
@@ -288,7 +289,7 @@ class GMRModel(Estimator):
                  reg_covar: float = 1e-6, ridge: float = 1e-9, max_iter: int = 100, tol: float = 1e-3,
                  cov: str = "total", em: str = "lapsim", missing: str = "error", meanshift: dict | None = None, random_state: int = 0,
                  projection: str = "eq9", select_k: str | None = None, k_max: int = 40,
-                 pca_scale: str | None = None, reference: str = "longest"):
+                 pca_scale: str | None = None, reference: str = "longest", split_in_time: bool = False):
         self.primitives = primitives
         self.n_components = n_components
         self.pca = pca
@@ -311,7 +312,7 @@ class GMRModel(Estimator):
         self.projection = projection
         self.select_k = select_k
         self.k_max = k_max
-        self.pca_scale, self.reference = pca_scale, reference
+        self.pca_scale, self.reference, self.split_in_time = pca_scale, reference, split_in_time
 
     def _check_param_combination(self) -> None:
         if self.select_k is not None and self.n_components is not None:
@@ -432,6 +433,7 @@ class GMRModel(Estimator):
             t5 = _time.perf_counter()
         else:
             labels_pts, n_modes, bws = self._primitives(x_s, h0)
+            labels_pts = split_in_time(labels_pts, tt) if self.split_in_time else labels_pts
             labels_pts = self._dissolve_small(x_s, labels_pts)
             timings["primitives"] = _time.perf_counter() - t4
 

@@ -379,3 +379,25 @@ class AdaptiveMeanShift:
         if A.shape[1] != self.cluster_centers_.shape[1]:
             raise LapsimError(f"mean shift: X has {A.shape[1]} dimensions, the model {self.cluster_centers_.shape[1]}")
         return cKDTree(self.cluster_centers_).query(A)[1].astype(np.int64)
+
+
+def split_in_time(labels, t, gap: float = 0.05) -> np.ndarray:
+    """Mean-shift modes cut into pieces contiguous in time: the samples of a mode, sorted by their (aligned) time
+    ``t``, start a new piece wherever two consecutive times are more than ``gap`` of the whole time span apart.
+    A place the motion visits twice (the approach and the withdrawal of a task) is one mode in space but two
+    motion primitives in [t, x]; one Gaussian over both times would blur the GMR mean at both. Returns labels
+    0..K'-1 (pieces of one mode numbered in time order)."""
+    labels = np.asarray(labels, dtype=np.int64)
+    t = np.asarray(t, dtype=np.float64)
+    if labels.shape != t.shape:
+        raise LapsimError(f"split_in_time: {labels.shape[0]} labels for {t.shape[0]} times")
+    span = float(t.max() - t.min()) if t.size else 0.0
+    out = np.empty_like(labels)
+    nxt = 0
+    for k in np.unique(labels):
+        idx = np.nonzero(labels == k)[0]
+        order = np.argsort(t[idx], kind="stable")
+        piece = np.concatenate([[0], np.cumsum(np.diff(t[idx][order]) > gap * span)])
+        out[idx[order]] = nxt + piece
+        nxt += int(piece[-1]) + 1
+    return out
