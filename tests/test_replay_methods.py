@@ -51,6 +51,13 @@ def test_anchors_are_the_objects_mean_pose_at_each_subtask_start(td_set, models)
         firsts.append(d.frame("duct grasp point")[0][i])
     np.testing.assert_allclose(e["obj_pos"], np.mean(firsts, axis=0), atol=1e-12)
     assert abs(np.linalg.norm(e["obj_quat"]) - 1.0) < 1e-9
+    # the set's mean jaw over the subtask, each demonstration's resampled to the stored length in normalised time
+    n = len(e["jaw"])
+    rows = []
+    for d in ds.demos:
+        jaw = np.asarray(d.jaw)[np.asarray(d.label) == k, ds.arms.index("left")]
+        rows.append(np.interp(np.linspace(0, 1, n), np.linspace(0, 1, jaw.size), jaw))
+    np.testing.assert_allclose(e["jaw"], np.mean(rows, axis=0), atol=1e-12)
     # the phases are in order and cover the demonstration
     ph = np.asarray(m.anchors["phases"])
     assert ph[0, 0] == 0.0 and abs(ph[-1, 1] - 1.0) < 1e-9 and np.all(np.diff(ph[:, 0]) > 0)

@@ -29,6 +29,8 @@ from typing import Any, Callable
 
 __all__ = ["TASK_METHODS", "fit_task_model", "task_summary_lines", "part_csv_paths", "still_arms", "task_anchors"]
 
+_ANCHOR_JAW_SAMPLES = 50  # samples of each subtask's mean jaw in a bundle's anchors
+
 #: the methods whose default output is a whole-task bundle
 TASK_METHODS = ("gmr", "keypoints", "average", "tpgmm")
 
@@ -121,6 +123,7 @@ def task_anchors(ds, parts, method: str) -> dict | None:
     if method == "tpgmm" or not getattr(ds, "has_frames", False):
         return None
     from lapsim.learn.adapters import object_anchor, subtask_phases
+    from lapsim.replay.builders import mean_jaw_profile
     from lapsim.tasks.frames import subtask_frames
 
     frames = subtask_frames(ds.task, ds.subtasks)
@@ -129,7 +132,11 @@ def task_anchors(ds, parts, method: str) -> dict | None:
     for k in range(len(ds.subtasks)):
         frame = frames[k] if frames[k] in tuple(ds.frame_names) else None
         for arm in arms:
-            entries.append({"arm": arm, "subtask": k, **object_anchor(ds, k, arm, frame, grasp_frames=frames)})
+            entry = {"arm": arm, "subtask": k, **object_anchor(ds, k, arm, frame, grasp_frames=frames)}
+            # the set's mean jaw over the subtask (time-normalised within it): a key-point path learns no jaw,
+            # and the whole demonstration's mean jaw does not keep time with its key-point-aligned path
+            entry["jaw"] = [float(v) for v in mean_jaw_profile(ds, arm, k, _ANCHOR_JAW_SAMPLES)]
+            entries.append(entry)
     return {"phases": subtask_phases(ds), "parts": entries}
 
 

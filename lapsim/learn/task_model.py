@@ -80,7 +80,8 @@ class TaskModel:
         self.parts = list(parts)
         #: gmr / keypoints / average bundles learned on a set with object frames: where each subtask's object
         #: was in the demonstrations (``{"phases": [[u0, u1] per subtask], "parts": [{"arm", "subtask",
-        #: "frame", "obj_pos", "obj_quat", "duration_s", "path_mm", "n_demos", "expects", ...}]}``), so that a
+        #: "frame", "obj_pos", "obj_quat", "duration_s", "path_mm", "n_demos", "expects", "jaw" (the set's
+        #: mean jaw over the subtask), ...}]}``), so that a
         #: replay re-anchors the learned paths on the objects where they are (closed loop); None: open loop
         self.anchors = anchors
         self.still_arms = list(still_arms)  # arms that never move in the demonstrations: no part, a replay holds them
@@ -292,4 +293,7 @@ def _check_anchors(anchors, what: str, subtasks) -> dict | None:
             raise LapsimError(f"{at}: 'expects' must be a list of event kinds")
         if e.get("held_offset") is not None and not _finite(e.get("held_offset"), 3):
             raise LapsimError(f"{at}: 'held_offset' must be 3 finite numbers")
+        jaw = e.get("jaw")
+        if jaw is not None and not (isinstance(jaw, list) and 2 <= len(jaw) <= 100_000 and _finite(jaw, len(jaw))):
+            raise LapsimError(f"{at}: 'jaw' must be a list of at least 2 finite jaw angles (rad)")
     return anchors

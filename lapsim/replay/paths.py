@@ -172,11 +172,18 @@ def path_parts(bundle, scene) -> PathBundle:
             parts.extend(_make(pieces, entries))
     else:
         whole = _whole_paths(bundle, scene)
+        tip_space = {p.arm: getattr(p.model, "space_", None) == "tip" for p in bundle.parts}
         for arm, (pos, quat, jaw, labels) in whole.items():
             pieces = []
             for k in range(len(phases)):
                 sl = _cut(pos.shape[0], k, labels, phases)
-                pieces.append((arm, k, pos[sl], quat[sl], None if jaw is None else jaw[sl]))
+                piece_jaw = None if jaw is None else jaw[sl]
+                stored = entries.get((arm, k), {}).get("jaw")
+                if kinds == {"keypoints"} and stored is not None and tip_space[arm]:
+                    # a key-point path learns no jaw: the set's mean jaw over this subtask keeps time with the
+                    # piece (the whole demonstration's mean, resampled, drifts from the key-point alignment)
+                    piece_jaw = np.asarray(stored, dtype=np.float64)
+                pieces.append((arm, k, pos[sl], quat[sl], piece_jaw))
             parts.extend(_make(pieces, entries))
     return PathBundle(parts=parts, robot=bundle.robot, task=bundle.task, subtasks=list(bundle.subtasks),
                       method=bundle.method)
