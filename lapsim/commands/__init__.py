@@ -85,10 +85,11 @@ COMMANDS: tuple[Command, ...] = (
             "contact with tissue or props, beside bare MuJoCo instruments. 'record': recording throughput per "
             "task. 'learn': time per stage of the learning pipelines beside peer libraries."),
     Command("demo", "lapsim.commands.demo", "the main job, end to end on the shipped defaults",
-            "The main job: loads the shipped demonstration sets (recording any that are missing), learns every "
-            "model, replays each headless with its task check, runs the collaboration experiment, writes .rrd "
-            "recordings, PNG figures and JSON reports into the output folder, and prints the summary beside the "
-            "papers' figures.", add="add_demo_arguments", run="run_demo"),
+            "The main job: loads the four tasks' shipped demonstration sets (recording any that are missing), "
+            "learns every method (gmr, keypoints, average, tpgmm) on every task, replays each closed loop on "
+            "perturbed scenes with its open-loop baseline on the same scenes, writes the models, one figure and one "
+            ".rrd recording per task and summary.json into the output folder, and prints the table of success "
+            "rates (--papers: the papers' tables too).", add="add_demo_arguments", run="run_demo"),
 )
 
 __all__ = ["COMMANDS", "Command"]
