@@ -9,7 +9,10 @@ figure, so that a run without contact shows as such.
 
 "During the oracle run" (not with ``--quick``): every task's scripted oracle performs its task once (subject
 S1, operator seed 0, the nominal scene), and the time inside the scene's steps is measured over the whole
-performance, beside the real-time factor of the whole run (oracle, IK and recording included).
+performance, beside the real-time factor of the whole run (oracle, IK and recording included). The column
+``cpu_real_time_factor`` gives the same physics figure from the CPU time of the stepping thread
+(``time.thread_time``) instead of the wall clock, for the peer too: on a machine shared with other jobs the
+wall-clock figures fall with the load, the CPU-time ones much less.
 """
 
 from __future__ import annotations
@@ -77,18 +80,21 @@ def _timed(fn, n_steps: int) -> float:
     return time.perf_counter() - t0
 
 
-def bare_instruments_steps_per_second(n_steps: int = 20000) -> float:
+def bare_instruments_steps_per_second(n_steps: int = 20000, cpu: bool = False) -> float:
+    """Steps per second of the peer model under random targets: per wall-clock second, or with ``cpu``
+    per CPU second of this thread."""
+    clock = time.thread_time if cpu else time.perf_counter
     m = mujoco.MjModel.from_xml_string(BARE_INSTRUMENTS_XML)
     d = mujoco.MjData(m)
     rng = np.random.default_rng(0)
     lo, hi = m.actuator_ctrlrange.T
     mujoco.mj_step(m, d, nstep=200)
     block = 50
-    t0 = time.perf_counter()
+    t0 = clock()
     for _ in range(n_steps // block):
         d.ctrl[:] = rng.uniform(lo, hi)
         mujoco.mj_step(m, d, nstep=block)
-    return (n_steps // block) * block / (time.perf_counter() - t0)
+    return (n_steps // block) * block / (clock() - t0)
 
 
 def _contact_points(scene: Scene) -> dict[str, np.ndarray]:
@@ -236,14 +242,15 @@ def measure_oracle_run(task_name: str) -> dict:
     task = get_task(task_name)
     scene = task.make_scene(None)
     inner = scene.step
-    spent = {"wall": 0.0, "steps": 0}
+    spent = {"wall": 0.0, "cpu": 0.0, "steps": 0}
 
     def timed_step(n: int = 1):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         try:
             return inner(n)
         finally:
             spent["wall"] += time.perf_counter() - t0
+            spent["cpu"] += time.thread_time() - c0
             spent["steps"] += int(n)
 
     scene.step = timed_step
@@ -254,7 +261,8 @@ def measure_oracle_run(task_name: str) -> dict:
     sps = spent["steps"] / max(spent["wall"], 1e-12)
     row = {"scene": scene.name, "condition": f"oracle run ({task_name}, {demo.t[-1]:.0f} s, "
            f"{'success' if demo.success else 'FAILED'})", "steps_per_s": sps, "real_time_factor": sps * dt,
-           "whole_run_real_time_factor": float(demo.t[-1]) / whole, "mean_contacts": float("nan"),
+           "whole_run_real_time_factor": float(demo.t[-1]) / whole,
+           "cpu_real_time_factor": spent["steps"] / max(spent["cpu"], 1e-12) * dt, "mean_contacts": float("nan"),
            "instrument_contacts": float("nan"), "with_movable": float("nan"), "timestep_s": dt, "nv": scene.model.nv}
     scene.close()
     return row
@@ -264,8 +272,10 @@ def run(quick: bool = False, seconds: float = 2.0, oracle: bool = True) -> list[
     seconds = min(seconds, 0.5) if quick else seconds
     rows = []
     peer = bare_instruments_steps_per_second(5000 if quick else 20000)
+    peer_cpu = bare_instruments_steps_per_second(5000 if quick else 20000, cpu=True)
     rows.append({"scene": "peer: two bare 5-DOF instruments (plain MuJoCo)", "condition": "random targets",
-                 "steps_per_s": peer, "real_time_factor": peer * 0.002, "mean_contacts": 0.0,
+                 "steps_per_s": peer, "real_time_factor": peer * 0.002, "cpu_real_time_factor": peer_cpu * 0.002,
+                 "mean_contacts": 0.0,
                  "instrument_contacts": 0.0, "with_movable": 0.0,
                  "timestep_s": 0.002, "nv": 10})
     for name in scene_names():
@@ -277,8 +287,10 @@ def run(quick: bool = False, seconds: float = 2.0, oracle: bool = True) -> list[
     for r in rows:
         r["vs_bare_instruments"] = r["steps_per_s"] / peer
         r.setdefault("whole_run_real_time_factor", float("nan"))
+        r.setdefault("cpu_real_time_factor", float("nan"))
     return rows
 
 
-COLUMNS = ["scene", "condition", "steps_per_s", "real_time_factor", "whole_run_real_time_factor", "mean_contacts",
+COLUMNS = ["scene", "condition", "steps_per_s", "real_time_factor", "cpu_real_time_factor", "whole_run_real_time_factor",
+           "mean_contacts",
            "instrument_contacts", "with_movable", "nv", "vs_bare_instruments"]
