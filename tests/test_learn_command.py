@@ -110,7 +110,7 @@ def test_gmr_rms_matches_brute_force(demoset, gmr_run):
     _, rep = gmr_run
     ds = load_set(demoset)
     X = [d.qpos for d in ds.demos]
-    assert rep["projection"] == "moments" and rep["select_k"] == "cv"  # lapsim learn's defaults on a user's set
+    assert rep["projection"] == "moments" and rep["select_k"] == "dtw"  # lapsim learn's defaults on a user's set
     model = GMRModel(random_state=3, **USER_DEFAULTS).fit(X, [d.label for d in ds.demos], times=[d.t for d in ds.demos],
                                          names=JOINTS, units=UNITS)
     mean, _ = model.predict()
@@ -135,12 +135,12 @@ def test_gmr_one_arm_tip_space_and_subtask(demoset, tmp_path):
     assert list(rep["rms"]["per_instrument"]) == ["right"]
     assert rep["inputs"]["subtask"] == {"index": 1, "name": "act"}
     assert rep["primitives"] == "kmeans" and rep["pca"] is False
-    # only the 'act' samples: the reference demonstration's subtask-1 span
+    # only the 'act' samples: the DTW barycentre of the subtask-1 spans (reference=average), their mean length
     from lapsim.demos import load_set
 
     ds = load_set(demoset)
-    ref = ds.demos[rep["reference_index"]]
-    assert values.shape[0] == int(np.sum(ref.label == 1))
+    assert rep["reference_index"] is None
+    assert values.shape[0] == int(round(np.mean([np.sum(d.label == 1) for d in ds.demos])))
 
 
 def test_param_sets_declared_estimator_parameters(demoset, tmp_path, capsys):

@@ -51,8 +51,9 @@ def test_gmr_user_defaults_beat_the_naive_mean(D, M, N, seed, extra):
     s = _set(D, M, N, seed, extra)
     g = GMRModel(**gmr_mod.USER_DEFAULTS).fit(s.demos, rate=s.rate)
     _check_beats_everything(g.predict()[0], s)
-    # K chosen by held-out demonstrations lies inside its grid, not on its bound
-    assert 2 <= g.K_ <= g.n_modes_ < g.k_max and g.n_modes_ in g.k_scores_
+    # K is the grid's K of the lowest held-out DTW-RMSE (select_k="dtw")
+    assert 2 <= g.K_ <= g.k_max and g.K_ in g.k_scores_
+    assert g.k_scores_[g.K_] == min(g.k_scores_.values())
 
 
 @pytest.mark.parametrize("D,M,N,seed,extra", SETS, ids=IDS)
@@ -170,6 +171,23 @@ def test_select_k_on_a_set_too_small_for_its_grid_falls_back_to_the_primitives()
     u = np.linspace(0.0, 1.0, 7)
     demos = [np.c_[np.sin(3 * u), np.cos(2 * u)], np.c_[np.sin(3 * u ** 1.2), np.cos(2 * u ** 1.2) + 0.01]]
     g = GMRModel(**gmr_mod.USER_DEFAULTS).fit(demos, rate=10.0)
-    ms = GMRModel(projection="moments").fit(demos, rate=10.0)
+    ms = GMRModel(**{**gmr_mod.USER_DEFAULTS, "select_k": None}).fit(demos, rate=10.0)
     assert g.k_scores_ == {} and g.K_ == ms.K_
     np.testing.assert_array_equal(g.predict()[0], ms.predict()[0])
+
+
+def test_select_k_dtw_scores_are_held_out_dtw_rmse_in_the_data_units():
+    # the DTW-RMSE is in the units of the data: demonstrations scaled by c give every held-out score times c
+    # (standardization and PCA see the same shapes) and the same K; and on a set with sharp turns the K of the
+    # lowest held-out DTW-RMSE is at least the one-standard-error K of "cv", with a score no worse
+    s = _set(2, 25, 250, 8, {"warp": 0.45, "corners": 2})
+    kw = {**gmr_mod.USER_DEFAULTS, "k_max": 40}
+    a = GMRModel(**kw).fit(s.demos, rate=s.rate)
+    b = GMRModel(**kw).fit([1000.0 * d for d in s.demos], rate=s.rate)
+    assert a.K_ == b.K_ and sorted(a.k_scores_) == sorted(b.k_scores_)
+    for k, v in a.k_scores_.items():
+        assert b.k_scores_[k] == pytest.approx(1000.0 * v, rel=1e-6)
+    cv = GMRModel(**{**kw, "select_k": "cv"}).fit(s.demos, rate=s.rate)
+    assert a.K_ >= cv.K_
+    assert generalization_scores(a.predict()[0], s.demos)["relative"] <= \
+        generalization_scores(cv.predict()[0], s.demos)["relative"] + 1e-9

@@ -26,9 +26,9 @@ Methods and what they read:
 
 Defaults on the user's data differ from the papers' pipelines where those lost to the plain mean of the
 linearly time-normalised demonstrations (``docs/learn/defaults.md``): ``gmr`` keeps what a truncated PCA drops
-(``projection=moments``) and picks K by held-out demonstrations (``select_k=cv``, unless ``--primitives`` or
-``n_components`` is given); ``keypoints`` picks the spline's smoothing by cross-validation over the
-demonstrations (``smoothing_rule=cv``). ``--param projection=eq9 --param select_k=null`` and ``--param
+(``projection=moments``), aligns onto a DTW barycentre (``reference=average``) and picks K by the held-out
+demonstrations' DTW-RMSE (``select_k=dtw``, ``k_max=100``, unless ``--primitives`` or ``n_components`` is given); ``keypoints`` picks the spline's smoothing by cross-validation over the
+demonstrations (``smoothing_rule=cv``). ``--param projection=eq9 --param select_k=null --param reference=longest`` and ``--param
 smoothing_rule=p`` give the papers' pipelines.
 
 ``--subtask`` for ``gmr`` and ``keypoints`` restricts the fit to that subtask's samples. Subtasks are given by

@@ -13,6 +13,7 @@ import numpy as np
 
 from lapsim.errors import LapsimError
 from lapsim.learn import dtw as _dtw
+from lapsim.learn import gmr_select as _select
 from lapsim.learn.adapters import demoset_arrays
 from lapsim.learn.base import Estimator, boolean, integer, mapping, options, real
 from lapsim.learn.bandwidth import latent_bandwidth
@@ -24,8 +25,9 @@ __all__ = ["GMRModel", "gmr_predict", "align_demonstrations", "USER_DEFAULTS"]
 MODEL_KIND = "gmr"
 _PRIMITIVES = ("adaptive", "fixed", "kmeans")
 # what ``lapsim learn`` fits on a user's demonstrations unless told otherwise (docs/learn/defaults.md): the
-# dropped PCA directions kept, K by held-out demonstrations; the class defaults stay the paper's pipeline
-USER_DEFAULTS = {"projection": "moments", "select_k": "cv"}
+# dropped PCA directions kept, DTW onto a barycentre, K by the held-out demonstrations' DTW-RMSE; the class
+# defaults stay the paper's pipeline
+USER_DEFAULTS = {"projection": "moments", "select_k": "dtw", "reference": "average", "k_max": 100}
 
 
 # ------------------------------------------------------------------------------------------------
@@ -245,8 +247,8 @@ class GMRModel(Estimator):
     covariance re-estimated in the original space from the latent responsibilities, so that what a truncated
     PCA dropped stays in the generalized trajectory), ``select_k`` (None: K from the primitives; "bic": K from
     a grid up to ``k_max`` by the Bayesian information criterion of k-means-started EM on [t, latent]; "heldout"
-    and "cv": by held-out demonstrations, their log-likelihood or the error of the GMR mean with the
-    one-standard-error rule, docs/learn/defaults.md; the scores per K in ``k_scores_``); ``reference`` ("longest":
+    , "cv" and "dtw": by held-out demonstrations, their log-likelihood, the error of the GMR mean with the
+    one-standard-error rule, or their DTW-RMSE against it, ``gmr_select``; the scores per K in ``k_scores_``); ``reference`` ("longest":
     DTW onto the longest demonstration, the paper's; "average": onto a per-subtask DTW barycentre of the segments);
     ``split_in_time`` (cut every mean-shift mode into pieces contiguous in time, ``meanshift.split_in_time``).
 
@@ -268,7 +270,7 @@ class GMRModel(Estimator):
         "reg_covar": real(0.0), "ridge": real(0.0), "max_iter": integer(1), "tol": real(0.0),
         "cov": options("total", "eq13"), "em": options("lapsim", "sklearn"), "missing": options("error", "drop"),
         "meanshift": mapping(none=True), "random_state": integer(0, none=True),
-        "projection": options("eq9", "moments"), "select_k": options("bic", "heldout", "cv", none=True), "k_max": integer(2),
+        "projection": options("eq9", "moments"), "select_k": options("bic", "heldout", "cv", "dtw", none=True), "k_max": integer(2),
         "reference": options("longest", "average"), "split_in_time": boolean(),
     }
     _fitted_arrays = {
@@ -425,8 +427,9 @@ class GMRModel(Estimator):
         picked = None
         self.k_scores_ = {}
         if self.select_k is not None:
-            pick = self._select_bic if self.select_k == "bic" else self._select_heldout
-            picked = pick(data, h0, M)  # None: too few samples for any K of the grid (the primitives decide)
+            ctx = {"X": X, "t": t_ref, "mean": m, "A": A, "scale": pscale}
+            picked = (_select.select_bic(self, data, h0, M) if self.select_k == "bic" else
+                      _select.select_heldout(self, data, h0, M, ctx))  # None: too few samples for any K (primitives decide)
         if picked is not None:
             labels_pts, n_modes, bws, gm = picked
             timings["primitives"] = _time.perf_counter() - t4
@@ -545,76 +548,6 @@ class GMRModel(Estimator):
     def _k_grid(self, n: int, p: int) -> np.ndarray:
         grid = np.unique(np.round(np.geomspace(2, int(self.k_max), 10)).astype(int))
         return grid[grid * (p + 1) <= n]
-
-    def _select_heldout(self, data: np.ndarray, h0: float, M: int):
-        """K by held-out demonstrations (docs/learn/gmr.md, "Choosing K"): the M aligned demonstrations (rows
-        demonstration-major) in F = min(3, M) folds (demonstration j in fold j mod F), every sample kept when the
-        set is small, else every s-th sample (s = ceil(M N / 12000)) for the search; for every K of a geometric
-        grid 2..k_max, k-means-started EM (tolerance at least 1e-2) on the other folds, scored on the held-out demonstrations:
-        ``select_k="heldout"``: their mean log-likelihood of [t, latent], the K of the highest mean;
-        ``"cv"``: the mean squared error of the GMR mean (latent units) at their times, the smallest K whose
-        mean error is within one standard error (over the folds) of the lowest (the one-standard-error rule).
-        The chosen K is refitted on every sample. Returns (labels, K, bandwidths, fitted mixture), or None where
-        no K of the grid can be fitted (a set too small: K then comes from the primitives, as without select_k)."""
-        n, p = data.shape
-        demo, pos = self._rows  # rows demonstration-major (_dtw.sample_rows)
-        stride = max(1, int(math.ceil(n / 12000.0)))
-        keep = (pos % stride) == 0
-        sub, sub_demo = data[keep], demo[keep]
-        F = min(3, M)
-        loglik = self.select_k == "heldout"
-        scores: dict[int, tuple[float, float]] = {}
-        for K in self._k_grid(int(np.sum((sub_demo % F) != 0)), p):
-            vals = []
-            for f in range(F):
-                test = (sub_demo % F) == f
-                try:
-                    _, gm = self._kmeans_em(sub[~test], int(K), tol=max(float(self.tol), 1e-2))
-                except LapsimError:
-                    vals = []
-                    break
-                if loglik:
-                    vals.append(-gm._e_step(*gm._prepare(sub[test]))[0] if isinstance(gm, _FullGMM)
-                                else -float(gm.score(sub[test])))
-                else:
-                    mu, _ = gmr_predict(gm.weights_, gm.means_, gm.covariances_, sub[test, 0], cov="eq13")
-                    vals.append(float(np.mean((mu - sub[test, 1:]) ** 2)))
-            if not vals:
-                break
-            scores[int(K)] = (float(np.mean(vals)), float(np.std(vals, ddof=1)) / math.sqrt(F) if F > 1 else 0.0)
-        if not scores:
-            return None
-        k_best = min(scores, key=lambda k: scores[k][0])
-        if loglik:
-            K = k_best
-        else:
-            bound = scores[k_best][0] + scores[k_best][1]
-            K = min(k for k in scores if scores[k][0] <= bound)
-        self.k_scores_ = {k: v[0] for k, v in scores.items()}
-        lab, gm = self._kmeans_em(data, K)
-        return lab, K, np.full(n, h0), gm
-
-    def _select_bic(self, data: np.ndarray, h0: float, M: int):
-        """K by BIC over a geometric grid 2..k_max (8 values): k-means-started EM on [t, latent], BIC =
-        -2 log L + (free parameters) log n with n every sample. Returns (labels, K, bandwidths, fitted mixture),
-        or None where no K of the grid can be fitted."""
-        n, p = data.shape
-        best = None
-        for K in np.unique(np.round(np.geomspace(2, int(self.k_max), 8)).astype(int)):
-            if K * (p + 1) > n:
-                break
-            try:
-                lab, gm = self._kmeans_em(data, int(K))
-            except LapsimError:
-                continue
-            n_par = K * (p + p * (p + 1) / 2) + K - 1
-            bic = -2.0 * n * float(gm.lower_bound_) + n_par * math.log(n)
-            if best is None or bic < best[0]:
-                best = (bic, lab, int(K), gm)
-        if best is None:
-            return None
-        _, lab, K, gm = best
-        return lab, K, np.full(n, h0), gm
 
     def _dissolve_small(self, x_s: np.ndarray, labels: np.ndarray) -> np.ndarray:
         n, d = x_s.shape
