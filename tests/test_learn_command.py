@@ -135,12 +135,12 @@ def test_gmr_one_arm_tip_space_and_subtask(demoset, tmp_path):
     assert list(rep["rms"]["per_instrument"]) == ["right"]
     assert rep["inputs"]["subtask"] == {"index": 1, "name": "act"}
     assert rep["primitives"] == "kmeans" and rep["pca"] is False
-    # only the 'act' samples: the DTW barycentre of the subtask-1 spans (reference=average), their mean length
+    # only the 'act' samples: the reference demonstration's subtask-1 span
     from lapsim.demos import load_set
 
     ds = load_set(demoset)
-    assert rep["reference_index"] is None
-    assert values.shape[0] == int(round(np.mean([np.sum(d.label == 1) for d in ds.demos])))
+    ref = ds.demos[rep["reference_index"]]
+    assert values.shape[0] == int(np.sum(ref.label == 1))
 
 
 def test_param_sets_declared_estimator_parameters(demoset, tmp_path, capsys):

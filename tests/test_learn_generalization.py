@@ -14,6 +14,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from lapsim.errors import LapsimError
 from lapsim.learn import gmr as gmr_mod
 from lapsim.learn import keypoints as kp_mod
 from lapsim.learn.averaging import CurveAverager
@@ -171,8 +172,8 @@ def test_select_k_on_a_set_too_small_for_its_grid_falls_back_to_the_primitives()
     u = np.linspace(0.0, 1.0, 7)
     demos = [np.c_[np.sin(3 * u), np.cos(2 * u)], np.c_[np.sin(3 * u ** 1.2), np.cos(2 * u ** 1.2) + 0.01]]
     g = GMRModel(**gmr_mod.USER_DEFAULTS).fit(demos, rate=10.0)
-    ms = GMRModel(**{**gmr_mod.USER_DEFAULTS, "select_k": None}).fit(demos, rate=10.0)
-    assert g.k_scores_ == {} and g.K_ == ms.K_
+    ms = GMRModel(**{**gmr_mod.USER_DEFAULTS, "select_k": None, "reference": "longest"}).fit(demos, rate=10.0)
+    assert g.k_scores_ == {} and g.K_ == ms.K_ and g.reference_used_ == "longest"
     np.testing.assert_array_equal(g.predict()[0], ms.predict()[0])
 
 
@@ -187,7 +188,22 @@ def test_select_k_dtw_scores_are_held_out_dtw_rmse_in_the_data_units():
     assert a.K_ == b.K_ and sorted(a.k_scores_) == sorted(b.k_scores_)
     for k, v in a.k_scores_.items():
         assert b.k_scores_[k] == pytest.approx(1000.0 * v, rel=1e-6)
-    cv = GMRModel(**{**kw, "select_k": "cv"}).fit(s.demos, rate=s.rate)
+    assert a.reference_used_ == b.reference_used_
+    cv = GMRModel(**{**kw, "select_k": "cv", "reference": a.reference_used_}).fit(s.demos, rate=s.rate)
     assert a.K_ >= cv.K_
     assert generalization_scores(a.predict()[0], s.demos)["relative"] <= \
         generalization_scores(cv.predict()[0], s.demos)["relative"] + 1e-9
+
+
+def test_reference_auto_keeps_the_reference_of_the_lower_held_out_dtw_rmse():
+    # the two fixed references fitted on their own: "auto" is the one whose lowest held-out score is lower,
+    # and gives exactly its trajectory
+    s = _set(2, 7, 500, 1, {})
+    kw = {**gmr_mod.USER_DEFAULTS, "k_max": 40}
+    fixed = {r: GMRModel(**{**kw, "reference": r}).fit(s.demos, rate=s.rate) for r in ("longest", "average")}
+    auto = GMRModel(**kw).fit(s.demos, rate=s.rate)
+    want = min(fixed, key=lambda r: min(fixed[r].k_scores_.values()))
+    assert auto.reference_used_ == want and auto.reference == "auto" and auto.report()["reference"] == want
+    np.testing.assert_array_equal(auto.predict()[0], fixed[want].predict()[0])
+    with pytest.raises(LapsimError, match="select_k='dtw'"):
+        GMRModel(select_k="cv", reference="auto").fit(s.demos, rate=s.rate)

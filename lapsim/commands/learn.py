@@ -26,8 +26,8 @@ Methods and what they read:
 
 Defaults on the user's data differ from the papers' pipelines where those lost to the plain mean of the
 linearly time-normalised demonstrations (``docs/learn/defaults.md``): ``gmr`` keeps what a truncated PCA drops
-(``projection=moments``), aligns onto a DTW barycentre (``reference=average``) and picks K by the held-out
-demonstrations' DTW-RMSE (``select_k=dtw``, ``k_max=100``, unless ``--primitives`` or ``n_components`` is given); ``keypoints`` picks the spline's smoothing by cross-validation over the
+(``projection=moments``), aligns onto the longest demonstration or a DTW barycentre (``reference=auto``) and picks it and
+K by the held-out demonstrations' DTW-RMSE (``select_k=dtw``, ``k_max=100``, unless ``--primitives`` or ``n_components`` is given); ``keypoints`` picks the spline's smoothing by cross-validation over the
 demonstrations (``smoothing_rule=cv``). ``--param projection=eq9 --param select_k=null --param reference=longest`` and ``--param
 smoothing_rule=p`` give the papers' pipelines.
 
@@ -496,6 +496,7 @@ def _learn_gmr(ds, k, *, arm, space, primitives, pca, seed, timings, want_figure
     defaults = dict(USER_DEFAULTS)
     if primitives is not None or "n_components" in params:
         defaults.pop("select_k")
+        defaults.pop("reference")  # the paper's longest demonstration: "auto" chooses by select_k="dtw"
     model = _with_params(GMRModel(primitives=primitives or "adaptive", pca=pca, random_state=int(seed), **defaults),
                          params)
     model.fit(arrays, labels, times=times, names=names, units=units)

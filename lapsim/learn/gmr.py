@@ -25,9 +25,9 @@ __all__ = ["GMRModel", "gmr_predict", "align_demonstrations", "USER_DEFAULTS"]
 MODEL_KIND = "gmr"
 _PRIMITIVES = ("adaptive", "fixed", "kmeans")
 # what ``lapsim learn`` fits on a user's demonstrations unless told otherwise (docs/learn/defaults.md): the
-# dropped PCA directions kept, DTW onto a barycentre, K by the held-out demonstrations' DTW-RMSE; the class
+# dropped PCA directions kept, the DTW reference (longest demonstration or barycentre) and K by the held-out demonstrations' DTW-RMSE; the class
 # defaults stay the paper's pipeline
-USER_DEFAULTS = {"projection": "moments", "select_k": "dtw", "reference": "average", "k_max": 100}
+USER_DEFAULTS = {"projection": "moments", "select_k": "dtw", "reference": "auto", "k_max": 100}
 
 
 # ------------------------------------------------------------------------------------------------
@@ -249,7 +249,8 @@ class GMRModel(Estimator):
     a grid up to ``k_max`` by the Bayesian information criterion of k-means-started EM on [t, latent]; "heldout"
     , "cv" and "dtw": by held-out demonstrations, their log-likelihood, the error of the GMR mean with the
     one-standard-error rule, or their DTW-RMSE against it, ``gmr_select``; the scores per K in ``k_scores_``); ``reference`` ("longest":
-    DTW onto the longest demonstration, the paper's; "average": onto a per-subtask DTW barycentre of the segments);
+    DTW onto the longest demonstration, the paper's; "average": onto a per-subtask DTW barycentre of the segments;
+    "auto": both, the one of the lower held-out DTW-RMSE (needs select_k="dtw"), in ``reference_used_``);
     ``split_in_time`` (cut every mean-shift mode into pieces contiguous in time, ``meanshift.split_in_time``).
 
     Fitted attributes (paper's names): ``priors_`` (K,), ``means_`` (K, 1+D) [t, X_s], ``covariances_``
@@ -271,7 +272,7 @@ class GMRModel(Estimator):
         "cov": options("total", "eq13"), "em": options("lapsim", "sklearn"), "missing": options("error", "drop"),
         "meanshift": mapping(none=True), "random_state": integer(0, none=True),
         "projection": options("eq9", "moments"), "select_k": options("bic", "heldout", "cv", "dtw", none=True), "k_max": integer(2),
-        "reference": options("longest", "average"), "split_in_time": boolean(),
+        "reference": options("longest", "average", "auto"), "split_in_time": boolean(),
     }
     _fitted_arrays = {
         "priors": "priors_", "means": "means_", "covariances": "covariances_", "priors_latent": "priors_latent_",
@@ -317,6 +318,8 @@ class GMRModel(Estimator):
         self.pca_scale, self.reference, self.split_in_time = pca_scale, reference, split_in_time
 
     def _check_param_combination(self) -> None:
+        if self.reference == "auto" and self.select_k != "dtw":
+            raise LapsimError("GMRModel: reference='auto' chooses by the held-out DTW-RMSE; it needs select_k='dtw'")
         if self.select_k is not None and self.n_components is not None:
             raise LapsimError("GMRModel: select_k chooses K itself; leave n_components=None")
 
@@ -327,7 +330,24 @@ class GMRModel(Estimator):
         ``names``/``units`` label the D columns."""
         self._validate_params()
         with _single_thread_blas():
-            return self._fit(demos, labels, rate, times, names=names, units=units)
+            if self.reference != "auto":
+                self._fit(demos, labels, rate, times, names=names, units=units)
+                self.reference_used_ = self.reference
+                return self
+            # reference="auto" (select_k="dtw"): both references, the one of the lower held-out DTW-RMSE; the
+            # longest demonstration (the paper's) where a set is too small for any K of the grid
+            fits = {}
+            for ref in ("longest", "average"):
+                self.reference = ref
+                try:
+                    self._fit(demos, labels, rate, times, names=names, units=units)
+                finally:
+                    self.reference = "auto"
+                fits[ref] = (min(self.k_scores_.values()) if self.k_scores_ else math.inf, dict(self.__dict__))
+            best = "average" if fits["average"][0] < fits["longest"][0] else "longest"
+            self.__dict__.update(fits[best][1])
+            self.reference, self.reference_used_ = "auto", best
+            return self
 
     def fit_demoset(self, demoset, *, arm: str | int | None = None, space: str = "joint") -> "GMRModel":
         """Fit one arm of a demonstration set in joint or tool-tip space (:func:`lapsim.learn.adapters.demoset_arrays`)."""
@@ -617,7 +637,8 @@ class GMRModel(Estimator):
             "explained_variance": float(np.sum(self.explained_variance_ratio_)),
             "projection": self.projection, "select_k": self.select_k,
             "n_demos": int(self.aligned_.shape[0]) if hasattr(self, "aligned_") else None,
-            "reference_index": self.reference_index_, "dropped": list(self.dropped_),
+            "reference_index": self.reference_index_, "reference": getattr(self, "reference_used_", self.reference),
+            "dropped": list(self.dropped_),
             "em_converged": self.converged_, "timings_s": dict(self.timings_),
         }
 
