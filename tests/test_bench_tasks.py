@@ -69,3 +69,20 @@ def test_command_on_one_performance(tmp_path, capsys):
     assert run["success"] and all(run["criteria"].values()) and run["subject"] == "S1"
     with pytest.raises(SystemExit):
         main(["bench", "tasks", "--seeds", "0"])
+
+
+def test_sim_rows_with_undefined_figures_are_written_as_null(tmp_path, monkeypatch, capsys):
+    # The oracle-run rows of bench sim have no contact counts (NaN in the table): the JSON must still be
+    # written, with null there, instead of a traceback from the strict JSON writer.
+    from lapsim.bench import sim
+
+    row = {"scene": "s", "condition": "c", "steps_per_s": 10.0, "real_time_factor": 0.02,
+           "cpu_real_time_factor": float("nan"), "whole_run_real_time_factor": float("nan"),
+           "mean_contacts": float("nan"), "instrument_contacts": float("nan"), "with_movable": float("nan"),
+           "nv": 3, "vs_bare_instruments": 0.5}
+    monkeypatch.setattr(sim, "run", lambda quick=False, seconds=2.0: [row])
+    out = tmp_path / "sim.json"
+    assert main(["bench", "sim", "--out", str(out)]) == 0
+    (written,) = json.loads(out.read_text())["sim"]
+    assert written["mean_contacts"] is None and written["steps_per_s"] == 10.0
+    assert "wrote" in capsys.readouterr().out

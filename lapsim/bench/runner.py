@@ -8,7 +8,7 @@ import platform
 import time
 
 from lapsim import __version__
-from lapsim.io import atomic_write_json
+from lapsim.io import atomic_write_json, json_ready
 from lapsim.report import print_table
 
 LEARN_MODULES = ["lapsim.bench.learn_gmr", "lapsim.bench.learn_keypoints", "lapsim.bench.learn_hmc"]
@@ -68,7 +68,7 @@ def run_benchmarks(suite: str = "all", out: str = "bench-results.json", quick: b
         result["tasks"] = {"seeds": n, "rows": rows}
         if any(c["ok"] is False for c in checks):
             status = 1
-    atomic_write_json(out, result)
+    atomic_write_json(out, json_ready(result))
     print(f"wrote {out}")
     return status
 
@@ -85,6 +85,6 @@ def run_learn_real(data, out: str, fetch: bool = False, shapes=None, jigsaws: bo
     summ = learn_real.summary(rows)
     print_table(summ, ["set", "method", "shapes", "min", "median", "max", "ok", "beats_best"])
     result["learn_real"] = {"rows": rows, "summary": summ}
-    atomic_write_json(out, result)
+    atomic_write_json(out, json_ready(result))
     print(f"wrote {out}")
     return 0 if all(r["ok"] for r in rows) else 1
