@@ -371,15 +371,8 @@ def test_the_gallbladder_wall_is_a_rounded_face_standing_out_toward_the_instrume
     from lapsim.sim.scenes.laptrainer_tasks import WALL_BULGE
 
     def grid(**kw):
-        ss = build_clip_deployment(**kw)
-        m = ss.spec.compile()
-        d = mujoco.MjData(m)
-        mujoco.mj_kinematics(m, d)
-        h = ss.tissue["membrane"]
-        nu, nv = h.shape
-        P = np.array([d.xpos[m.body(b).id] for b in h.vertex_bodies]).reshape(nv, nu, 3)
-        trocar = d.site_xpos[m.site("left/rcm").id]
-        return P, trocar
+        P, d, m = _wall_rest_grid(with_data=True, **kw)
+        return P, d.site_xpos[m.site("left/rcm").id]
 
     for bulge, P_tr in ((WALL_BULGE, grid()), (0.0, grid(wall_bulge=0.0))):
         P, trocar = P_tr
@@ -397,14 +390,16 @@ def test_the_gallbladder_wall_is_a_rounded_face_standing_out_toward_the_instrume
         build_clip_deployment(wall_bulge=0.5)
 
 
-def _wall_rest_grid(**kw):
+def _wall_rest_grid(with_data: bool = False, **kw):
+    """The gallbladder wall's vertex positions at rest, (rows, columns, 3); with the data and model too."""
     ss = build_clip_deployment(**kw)
     m = ss.spec.compile()
     d = mujoco.MjData(m)
     mujoco.mj_kinematics(m, d)
     h = ss.tissue["membrane"]
     nu, nv = h.shape
-    return np.array([d.xpos[m.body(b).id] for b in h.vertex_bodies]).reshape(nv, nu, 3)
+    P = np.array([d.xpos[m.body(b).id] for b in h.vertex_bodies]).reshape(nv, nu, 3)
+    return (P, d, m) if with_data else P
 
 
 def test_the_gallbladder_wall_has_a_rounded_border():

@@ -18,6 +18,8 @@ from lapsim.errors import LapsimError
 from lapsim.teleop.bindings import KEY_CODES, bindings_from, default_bindings, load_bindings
 from lapsim.teleop.session import TeleopRun, replay_input, save_run
 
+from test_teleop import camera_in_task
+
 EXAMPLE = Path(__file__).resolve().parents[1] / "docs" / "teleop" / "bindings.example.json"
 
 
@@ -30,13 +32,6 @@ def press(run: TeleopRun, name: str, every: int = 5) -> None:
 def settle(run: TeleopRun, n: int = 80) -> None:
     for _ in range(n):
         run.tick([])
-
-
-def camera_in_task(run: TeleopRun) -> np.ndarray:
-    m, d = run.scene.model, run.scene.data
-    cam = d.cam_xmat[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, "endoscope")].reshape(3, 3)
-    task = d.site_xmat[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "task")].reshape(3, 3)
-    return task.T @ cam
 
 
 def tip_rotation(run: TeleopRun, arm: str) -> np.ndarray:
