@@ -362,6 +362,11 @@ class SceneLogger:
         d = self.data
         for b in self.moving_ids.tolist():
             self.rec.log(self.entities[b], rr.Transform3D(translation=d.xpos[b], quaternion=quat_xyzw(d.xquat[b])))
+        self._log_tissue_and_camera()
+
+    def _log_tissue_and_camera(self) -> None:
+        """The flex tissue's shape (when dynamic) and, every ``camera_every`` states, the endoscope image
+        of the state just set; counts the state."""
         if self.tissue == "dynamic":
             for fx in self.flexes:
                 self._log_flex(fx)
@@ -535,12 +540,7 @@ def log_episode(rec, scene, frames: Sequence[Mapping[str, Any]], *, name: str = 
         steps[i], times[i] = step, t
         xpos[i], xquat[i] = d.xpos[moving], d.xquat[moving]
         set_time(rec, step=step, time=t)
-        if logger.tissue == "dynamic":
-            for fx in logger.flexes:
-                logger._log_flex(fx)
-        if logger.camera is not None and logger.n_states % logger.camera_every == 0:
-            logger.log_camera()
-        logger.n_states += 1
+        logger._log_tissue_and_camera()
         for arm in scene.arms:
             pos, _ = scene.tip_pose(arm)
             tips[arm].append(pos)
