@@ -10,6 +10,7 @@ headless into the same bytes. Skipped when Xvfb or xdotool is missing, unless
 
 from __future__ import annotations
 
+import contextlib
 import os
 import select
 import shutil
@@ -87,20 +88,34 @@ def _wait_for(proc, text: str, timeout: float, seen: list[str]) -> None:
                          f"stderr: {proc.stderr.read() if proc.poll() is not None else '(running)'}")
 
 
-def test_keys_in_a_real_window_record_a_demonstration(display, tmp_path):
-    keys, tool, hand = _plan()
+def _press(env: dict, *names: str) -> None:
+    subprocess.run(["xdotool", "key", "--delay", "60", *names], env=env, check=True, timeout=60)
+
+
+@contextlib.contextmanager
+def _teleop_window(display: str, out, *args: str):
+    """``lapsim teleop TASK --out OUT --plain-render ARGS`` on the Xvfb display; yields (process, its env);
+    the process is killed on the way out if it is still running."""
     env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "WAYLAND_DISPLAY")}
     env["DISPLAY"] = display
-    out = tmp_path / "human"
-    proc = subprocess.Popen([sys.executable, "-m", "lapsim", "teleop", TASK, "--out", str(out), "--subject", "xdo",
-                             "--plain-render", "--max-runs", "1"], env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
-    seen: list[str] = []
-
-    def press(*names: str) -> None:
-        subprocess.run(["xdotool", "key", "--delay", "60", *names], env=env, check=True, timeout=60)
-
+    proc = subprocess.Popen([sys.executable, "-m", "lapsim", "teleop", TASK, "--out", str(out), "--plain-render", *args],
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
+        yield proc, env
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def test_keys_in_a_real_window_record_a_demonstration(display, tmp_path):
+    keys, tool, hand = _plan()
+    out = tmp_path / "human"
+    seen: list[str] = []
+    with _teleop_window(display, out, "--subject", "xdo", "--max-runs", "1") as (proc, env):
+        def press(*names: str) -> None:
+            _press(env, *names)
+
         _wait_for(proc, "window open", 90, seen)
         time.sleep(0.5)
         press("F9")
@@ -117,10 +132,6 @@ def test_keys_in_a_real_window_record_a_demonstration(display, tmp_path):
         press("F12")
         _wait_for(proc, "saved", 60, seen)
         assert proc.wait(timeout=60) == 0, proc.stderr.read()
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
 
     demos = load_set(out)
     assert len(demos) == 1 and demos.subjects == ("xdo",)
@@ -191,18 +202,14 @@ def _close_window(display: str, window: int) -> None:
 
 
 def test_closing_the_window_during_a_run_keeps_it_under_a_recovery_name(display, tmp_path):
-    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "WAYLAND_DISPLAY")}
-    env["DISPLAY"] = display
     out = tmp_path / "human"
-    proc = subprocess.Popen([sys.executable, "-m", "lapsim", "teleop", TASK, "--out", str(out), "--plain-render"],
-                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     seen: list[str] = []
-    try:
+    with _teleop_window(display, out) as (proc, env):
         _wait_for(proc, "window open", 90, seen)
         time.sleep(0.5)
-        subprocess.run(["xdotool", "key", "--delay", "60", "F9"], env=env, check=True, timeout=60)
+        _press(env, "F9")
         _wait_for(proc, "run 1 started", 30, seen)
-        subprocess.run(["xdotool", "key", "--delay", "60", "KP_6", "KP_6", "KP_8"], env=env, check=True, timeout=60)
+        _press(env, "KP_6", "KP_6", "KP_8")
         time.sleep(1.5)  # long enough for a few samples
         ids = subprocess.run(["xdotool", "search", "--name", "MuJoCo"], env=env, capture_output=True, text=True,
                              timeout=30).stdout.split()
@@ -211,10 +218,6 @@ def test_closing_the_window_during_a_run_keeps_it_under_a_recovery_name(display,
             _close_window(display, int(w))
         _wait_for(proc, "kept it as", 60, seen)
         assert proc.wait(timeout=60) == 0, proc.stderr.read()
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
     demos = load_set(out)
     assert len(demos) == 1 and demos[0].name == f"{TASK}_teleop_0000_recovered"
     assert any("1 run(s) saved" in line for line in seen + [proc.stdout.read()])
