@@ -371,3 +371,25 @@ def test_split_in_time_gives_a_revisited_place_two_primitives():
     assert split.K_ > plain.K_
     err = [np.sqrt(np.mean((m.predict()[0][None] - m.aligned_) ** 2)) for m in (plain, split)]
     assert err[1] < 0.7 * err[0], err
+
+
+def test_reference_used_is_stored_and_checked(tmp_path):
+    """reference="auto" keeps the reference it chose (reference_used_) through save/load; a file whose field is
+    missing or names no reference is refused, naming the field."""
+    from lapsim.learn._persist import load_model, save_model
+    from lapsim.learn.synthetic import make_demonstrations
+
+    s = make_demonstrations(6, 2, 250, seed=4)
+    model = GMRModel(projection="moments", select_k="dtw", reference="auto", k_max=12).fit(s.demos, rate=s.rate)
+    assert model.reference_used_ in ("longest", "average")
+    path = model.save(tmp_path / "auto.npz")
+    back = GMRModel.load(path)
+    assert back.reference == "auto" and back.reference_used_ == model.reference_used_
+    assert back.report()["reference"] == model.reference_used_
+    np.testing.assert_array_equal(back.predict()[0], model.predict()[0])
+    arrays, meta, kind = load_model(path)
+    for bad, match in (({k: v for k, v in meta.items() if k != "reference_used"}, "'reference_used' is missing"),
+                       ({**meta, "reference_used": "median"}, "'reference_used' must be")):
+        save_model(tmp_path / "bad.npz", kind, arrays, bad)
+        with pytest.raises(LapsimError, match=match):
+            GMRModel.load(tmp_path / "bad.npz")

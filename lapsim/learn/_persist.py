@@ -160,6 +160,8 @@ def _check_content(model) -> None:
         if model.reference_index_ is not None and model.reference_index_ >= MAX_DEMOS:
             raise LapsimError(f"field 'reference_index' is {model.reference_index_}; a set holds at most "
                               f"{MAX_DEMOS} demonstrations")
+        if model.reference_used_ not in ("longest", "average"):
+            raise LapsimError(f"field 'reference_used' must be 'longest' or 'average', got {model.reference_used_!r}")
         if model.converged_ is not None and not isinstance(model.converged_, bool):
             raise LapsimError(f"field 'converged' must be true or false, got {model.converged_!r}")
         if not isinstance(model.dropped_, list):

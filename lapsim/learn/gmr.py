@@ -283,7 +283,7 @@ class GMRModel(Estimator):
     _fitted_meta = {
         "K": "K_", "n_modes": "n_modes_", "h0": "h0_", "reference_index": "reference_index_",
         "dim_names": "dim_names_", "dim_units": "dim_units_", "dropped": "dropped_", "converged": "converged_",
-        "n_iter": "n_iter_", "n_features_in": "n_features_in_",
+        "n_iter": "n_iter_", "n_features_in": "n_features_in_", "reference_used": "reference_used_",
     }
 
     def __init__(self, primitives: str = "adaptive", n_components: int | None = None, pca: bool = True,
