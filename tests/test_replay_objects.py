@@ -186,3 +186,32 @@ def test_perturbation_stays_in_its_documented_ranges_and_is_seeded():
     cov = coverage("laptrainer", p)
     assert cov["displacement_mm"] == 10.0 and cov["not_covered"]  # the trainer builder turns nothing
     assert "15 deg" in cov["not_covered"][0]
+
+
+def test_davinci_pod_turns_up_to_15_deg_measured_from_the_physics():
+    """The wide preset turns the da Vinci pod by up to +-15 deg (issue 12): read as the angle between the
+    line from target S to target N in the scene and in the nominal scene (the pod's sites where MuJoCo puts
+    them), never above 15 deg, and over 20 scenes near it; the builder refuses a larger turn."""
+    from lapsim.replay.perturb import PRESETS, coverage, perturbed_scene
+    from lapsim.sim.scene import load_scene
+    from lapsim.tasks import get_task
+    from lapsim.tasks.frames import frame_reader
+
+    task = get_task("pin_transfer")
+
+    def heading(scene):
+        f = frame_reader(task, scene)
+        d = f.pose("target_N")[0] - f.pose("target_S")[0]
+        assert abs(d[2]) < 1e-6  # the pod's top face is level: the turn is about z
+        return np.degrees(np.arctan2(d[1], d[0]))
+
+    h0 = heading(task.make_scene(None))
+    turns = np.array([heading(perturbed_scene(task, s, PRESETS["wide"])) - h0 for s in range(20)])
+    assert np.all(np.abs(turns) <= 15.0 + 1e-6)
+    assert np.abs(turns).max() > 13.5 and (turns > 0).any() and (turns < 0).any()
+    assert coverage("davinci", PRESETS["wide"])["not_covered"] == []
+    # the builder's own default jitter (3 mm) keeps its small turn (jitter / 0.05 rad = 3.4 deg)
+    small = [heading(load_scene(task.scene_name, seed=s)) - h0 for s in range(5)]
+    assert max(abs(t) for t in small) <= np.degrees(0.003 / 0.05) + 1e-6
+    with pytest.raises(LapsimError, match="turn must be between 0 and"):
+        load_scene(task.scene_name, seed=1, jitter=0.01, turn=np.radians(20.0))

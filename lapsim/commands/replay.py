@@ -66,8 +66,8 @@ def add_replay_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPa
                         help="an IK failure or joint-range violation: stop with an error (default) or record it "
                              "and play on")
     parser.add_argument("--perturb", choices=("wide", "jitter"), default="wide",
-                        help="the perturbed scenes: 'wide' (default) objects moved up to 10 mm (turned up to the "
-                             "builder's limit), tissue stiffness +-30 %%, instrument start joints +-0.05 rad / 5 mm "
+                        help="the perturbed scenes: 'wide' (default) objects moved up to 10 mm (the da Vinci pod "
+                             "and pad turned up to +-15 deg), tissue stiffness +-30 %%, instrument start joints +-0.05 rad / 5 mm "
                              "(lapsim.replay.perturb); 'jitter' the scene builders' default jitter alone")
     parser.add_argument("--no-baseline", action="store_true",
                         help="a model replayed closed loop is also replayed open loop on the same scenes and "
@@ -149,7 +149,7 @@ def run_replay(args: argparse.Namespace) -> int:
             f"{f['median_turn_deg']:.1f})" for name, f in turns["frames"].items()))
         if turns["short"]:
             print(f"perturbation range not covered: object rotation +-15 deg: {', '.join(turns['short'])} never "
-                  f"turned by 15 deg")
+                  f"turned by {turns['want_deg'] - turns['tolerance_deg']:g} deg (15 less the sampling tolerance)")
     else:
         for gap in cov["not_covered"]:
             print(f"perturbation range not covered: {gap}")

@@ -6,12 +6,14 @@ elsewhere, all drawn from one seed (the same seed, the same scene).
 - ``displacement_m`` (default 10 mm): the objects, through the scene builder's own jitter (``seed``/``jitter``
   options): on the trainer the anatomy and the duct's end points move by up to +-10 mm per coordinate; on the
   da Vinci pod and pad the centre moves by up to +-10 mm in x and y and turns about z by up to
-  +-``displacement_m / 0.05`` rad (11.5 degrees at 10 mm; the builder's limit: its jitter is at most 10 mm).
+  +-``turn_deg`` (default 15 deg, the builders' ``turn`` option, at most 15 deg; measured over 20 pin-transfer
+  scenes (seeds 0-19) from the physics: the pins and targets turn up to 14.3 deg, median 7.5).
   The trainer builders turn no body, but the duct's two ends move independently, so the duct's frames (grasp
   point, cut point, clip site) do turn (measured over 20 scenes: up to 16.5-17.9 deg, median 11-13 deg); the
   gallbladder hold point does not. :func:`coverage` gives the builders' nominal figure and
   :func:`measured_turns` what each replayed scene's object frames really did (read from the physics);
-  ``lapsim replay`` prints both, and names the frames that never turned by 15 deg;
+  ``lapsim replay`` prints both, and names the frames that never turned by 15 deg (less 1.5 deg: the largest
+  of 20 uniform draws within +-15 deg is 14.3 on average);
 - ``stiffness`` (default 0.30): every tissue tendon's and tissue joint's stiffness (not the robots') scaled
   by one factor in [1 - 0.3, 1 + 0.3];
 - ``start_rad`` / ``start_m`` (defaults 0.05 rad, 5 mm): each instrument's joints (not the jaw) start offset
@@ -40,10 +42,11 @@ class Perturbation:
     stiffness: float = 0.30
     start_rad: float = 0.05
     start_m: float = 0.005
+    turn_deg: float = 15.0  # the da Vinci pod's / pad's turn about z (the trainer builders turn no body)
 
     @classmethod
     def none(cls) -> "Perturbation":
-        return cls(displacement_m=0.0, stiffness=0.0, start_rad=0.0, start_m=0.0)
+        return cls(displacement_m=0.0, stiffness=0.0, start_rad=0.0, start_m=0.0, turn_deg=0.0)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -56,12 +59,15 @@ class Perturbation:
                 raise LapsimError(f"perturbation {name} must be a finite number >= 0, got {v!r}")
         if self.stiffness >= 1.0:
             raise LapsimError(f"perturbation stiffness must be below 1 (a factor 1 +- it), got {self.stiffness}")
+        if self.turn_deg > 15.0:
+            raise LapsimError(f"perturbation turn_deg must be at most 15 (the da Vinci builders' limit), got "
+                              f"{self.turn_deg}")
         return self
 
 
 PRESETS = {
     "wide": Perturbation(),
-    "jitter": Perturbation(displacement_m=None, stiffness=0.0, start_rad=0.0, start_m=0.0),
+    "jitter": Perturbation(displacement_m=None, stiffness=0.0, start_rad=0.0, start_m=0.0, turn_deg=0.0),
 }
 
 
@@ -69,7 +75,14 @@ def coverage(robot: str, p: Perturbation) -> dict:
     """What the perturbation covers of the issue's ranges (objects +-10 mm and +-15 deg, stiffness +-30 %,
     start poses varied), and what it does not."""
     d = p.displacement_m
-    turn = 0.0 if robot == "laptrainer" or d is None else float(np.degrees(d / 0.05))
+    if robot == "laptrainer":
+        turn = 0.0
+    elif d is None:  # the builders' default jitter and its default turn (jitter / 0.05 rad)
+        from lapsim.sim.scenes.davinci_tasks import DEFAULT_JITTER
+
+        turn = float(np.degrees(DEFAULT_JITTER / 0.05))
+    else:
+        turn = float(p.turn_deg)
     return {"displacement_mm": None if d is None else d * 1000.0, "rotation_deg": turn,
             "stiffness_pct": p.stiffness * 100.0, "start_rad": p.start_rad, "start_mm": p.start_m * 1000.0,
             "not_covered": ([] if turn >= 15.0 else
@@ -77,10 +90,13 @@ def coverage(robot: str, p: Perturbation) -> dict:
                              f"{turn:.1f} deg"])}
 
 
-def measured_turns(results, want_deg: float = 15.0) -> dict:
+def measured_turns(results, want_deg: float = 15.0, tolerance_deg: float = 1.5) -> dict:
     """The object shifts and turns the replayed scenes really had (``initial_state["objects"]`` of each
     :class:`~lapsim.replay.results.ReplayResult`, read from the physics), per object frame: the largest and
-    the median; ``short``: the frames that never turned by ``want_deg`` (the issue's +-15 deg)."""
+    the median; ``short``: the frames that never turned by ``want_deg`` (the issue's +-15 deg) less
+    ``tolerance_deg``: turns drawn uniformly within +-15 deg reach, over 20 scenes, 14.3 deg on average (the
+    largest of 20 draws), never 15 itself; a frame that cannot turn (the gallbladder hold point: 0 deg) or
+    turns by a smaller range (the builders' old 11.5 deg) is still named."""
     per: dict[str, dict[str, list]] = {}
     for r in results:
         for name, v in (r.initial_state.get("objects") or {}).items():
@@ -90,8 +106,8 @@ def measured_turns(results, want_deg: float = 15.0) -> dict:
     frames = {name: {"n": len(d["turn_deg"]), "max_turn_deg": float(np.max(d["turn_deg"])),
                      "median_turn_deg": float(np.median(d["turn_deg"])), "max_shift_mm": float(np.max(d["shift_mm"])),
                      "median_shift_mm": float(np.median(d["shift_mm"]))} for name, d in per.items()}
-    short = [name for name, f in frames.items() if f["max_turn_deg"] < want_deg]
-    return {"frames": frames, "short": short, "want_deg": want_deg}
+    short = [name for name, f in frames.items() if f["max_turn_deg"] < want_deg - tolerance_deg]
+    return {"frames": frames, "short": short, "want_deg": want_deg, "tolerance_deg": tolerance_deg}
 
 
 def _rng(seed: int) -> np.random.Generator:
@@ -111,7 +127,8 @@ def perturbed_scene(task, seed: int | None, p: Perturbation):
         scene = task.make_scene(int(seed))
     else:
         limit = _MAX_DISPLACEMENT.get(task.robot, 0.01)
-        scene = load_scene(task.scene_name, seed=int(seed), jitter=min(float(p.displacement_m), limit))
+        options = {"turn": float(np.radians(p.turn_deg))} if task.robot == "davinci" else {}
+        scene = load_scene(task.scene_name, seed=int(seed), jitter=min(float(p.displacement_m), limit), **options)
     rng = _rng(seed)
     m = scene.model
     arms = tuple(scene.arms)

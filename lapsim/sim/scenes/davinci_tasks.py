@@ -19,7 +19,8 @@ the task frame (m):
 
 Both take ``seed`` and ``jitter``: with ``seed=None`` the layout is the nominal one; with a seed the
 props are perturbed reproducibly, each by at most ``jitter`` metres (default 3 mm): the pod or pad
-centre moves within +-jitter in x and y and turns within +-jitter/0.05 rad about z; each pin's start
+centre moves within +-jitter in x and y and turns within +-``turn`` rad about z (default jitter/0.05, the
+angle that moves the pad's ends, 5 cm out, by ``jitter``; at most :data:`MAX_TURN`, 15 deg); each pin's start
 moves within +-min(jitter/2, 1.5 mm) in its rack slot.
 """
 
@@ -34,6 +35,8 @@ from lapsim.sim.scenespec import SceneSpec
 from lapsim.sim.task_proxies import NeedlePassSpec, PinPlacedSpec, add_needle_park
 
 DEFAULT_JITTER = 0.003
+#: the largest turn of the pod or pad (rad): the +-15 deg of the replays' perturbed scenes (issue 12)
+MAX_TURN = float(np.radians(15.0))
 
 
 def _robot():
@@ -41,6 +44,16 @@ def _robot():
 
     spec = davinci_spec()
     return spec, tuple(ARMS), TASK_FRAME, props.TaskFrame.from_site(spec, TASK_FRAME)
+
+
+def _turn(j: float, turn: float | None, scene: str) -> float:
+    """The largest yaw (rad) of a jittered pod or pad: ``turn``, or by default the angle that moves its
+    ends, 5 cm out, by the jitter ``j``."""
+    if turn is None:
+        return j / 0.05
+    if isinstance(turn, bool) or not isinstance(turn, (int, float)) or not 0.0 <= float(turn) <= MAX_TURN + 1e-12:
+        raise LapsimError(f"scene {scene!r}: turn must be between 0 and {MAX_TURN:.4f} rad (15 deg), got {turn!r}")
+    return float(turn)
 
 
 def _perturbation(seed: int | None, jitter: float | None, scene: str) -> tuple[np.random.Generator | None, float]:
@@ -60,15 +73,16 @@ def _perturbation(seed: int | None, jitter: float | None, scene: str) -> tuple[n
 
 
 def build_pin_transfer(seed: int | None = None, jitter: float | None = None,
-                       place_radius: float = 0.005) -> SceneSpec:
+                       place_radius: float = 0.005, turn: float | None = None) -> SceneSpec:
     """The pin-transfer scene (Table I): the training pod with three pins in the East rack."""
     name = "davinci_pin_transfer"
     rng, j = _perturbation(seed, jitter, name)
+    t = _turn(j, turn, name)
     spec, arms, task_site, frame = _robot()
     center, yaw, offsets = (0.0, 0.0), 0.0, None
     if rng is not None:
         center = tuple(rng.uniform(-j, j, 2))
-        yaw = float(rng.uniform(-j / 0.05, j / 0.05))
+        yaw = float(rng.uniform(-t, t))
         offsets = rng.uniform(-min(j / 2, 0.0015), min(j / 2, 0.0015), (3, 2))
     pod = props.add_pin_pod(spec, frame, center=center, yaw=yaw, pin_offsets=offsets)
     # The moving jaw passes through the pins (the fixed jaw and the rest of the tool still push them):
@@ -98,13 +112,13 @@ def build_pin_transfer(seed: int | None = None, jitter: float | None = None,
                      description="training pod with three pins and four cardinal targets N/E/S/W", tissue=tissue)
 
 
-def _pad_placement(rng: np.random.Generator | None, j: float) -> tuple[tuple[float, float], float]:
-    """A suture pad's centre (m) and yaw (rad) in the task frame: nominal, or jittered by up to ``j`` (the
-    yaw by the angle that moves the pad's ends, 5 cm out, by ``j``)."""
+def _pad_placement(rng: np.random.Generator | None, j: float, t: float) -> tuple[tuple[float, float], float]:
+    """A suture pad's centre (m) and yaw (rad) in the task frame: nominal, or jittered by up to ``j`` and
+    turned by up to ``t`` (rad; :func:`_turn`)."""
     if rng is None:
         return (0.0, 0.0), 0.0
     center = tuple(rng.uniform(-j, j, 2))
-    return center, float(rng.uniform(-j / 0.05, j / 0.05))
+    return center, float(rng.uniform(-t, t))
 
 
 def _suture_tissue(layout: dict, pad, needle, thread, arms, park, seed, j: float) -> dict:
@@ -115,13 +129,13 @@ def _suture_tissue(layout: dict, pad, needle, thread, arms, park, seed, j: float
 
 
 def build_running_suture(seed: int | None = None, jitter: float | None = None, thread_segments: int = 12,
-                         pass_tolerance: float = 0.004) -> SceneSpec:
+                         pass_tolerance: float = 0.004, turn: float | None = None) -> SceneSpec:
     """The running-suture scene (Table II): the pad with three entry/exit pairs, the needle stuck in the
     pad at its park point, and the thread from the pad's start end to the needle's tail."""
     name = "davinci_running_suture"
     rng, j = _perturbation(seed, jitter, name)
     spec, arms, task_site, frame = _robot()
-    center, yaw = _pad_placement(rng, j)
+    center, yaw = _pad_placement(rng, j, _turn(j, turn, name))
     pad = props.add_suture_pad(spec, frame, center=center, yaw=yaw)
     pos, quat = props.needle_park_pose(pad)
     needle = props.add_needle(spec, frame, pos=pos, quat=quat)
@@ -180,7 +194,7 @@ def _look_at_quat(eye, target) -> np.ndarray:
 
 
 def build_running_suture_tissue(seed: int | None = None, jitter: float | None = None,
-                                thread_length: float = TISSUE_THREAD_LENGTH) -> SceneSpec:
+                                thread_length: float = TISSUE_THREAD_LENGTH, turn: float | None = None) -> SceneSpec:
     """The running suture with needle-tissue physics (issue 9; :mod:`lapsim.sim.suture` and
     :mod:`lapsim.sim.puncture`): the tiled foam pad with its incision, a 10 g needle parked 10 mm above
     stitch 0's approach pose (welded to the pad until a grasp holds it), a thread from the pad's start
@@ -193,7 +207,7 @@ def build_running_suture_tissue(seed: int | None = None, jitter: float | None = 
     name = "davinci_running_suture_tissue"
     rng, j = _perturbation(seed, jitter, name)
     spec, arms, task_site, frame = _robot()
-    center, yaw = _pad_placement(rng, j)
+    center, yaw = _pad_placement(rng, j, _turn(j, turn, name))
     pad = suture.add_foam_pad(spec, frame, center=center, yaw=yaw)
     pos, quat = suture.stitch_needle_pose(pad, 0)
     pos = pos + np.array([0.0, 0.0, TISSUE_PARK_LIFT])
