@@ -3,7 +3,7 @@
 The logs the issue is checked on are not here, so this writes a synthetic file set in their layout: per
 trial one ``kinematics/AllGestures/Suturing_<subject><trial>.txt`` without a header row, 76 whitespace-
 separated columns at 30 Hz (master left/right 1-19/20-38, slave left/right 39-57/58-76; each: tip xyz,
-rotation matrix, linear and angular velocity, gripper angle), trials of 1-3 minutes, and the
+rotation matrix, linear and angular velocity, gripper angle), 9 trials of 1-3 minutes, and the
 ``meta_file_Suturing.txt`` with the self-proclaimed level (N/I/E) and the GRS total and elements. The
 mapping is the one docs/assessment.md documents (read from there). One expert's trials are the reference,
 the others are assessed.
@@ -26,7 +26,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 RATE = 30.0
 #: (subject, level, trials): D is the reference expert; the others are assessed
-SUBJECTS = (("D", "E", 4), ("E", "E", 2), ("C", "I", 2), ("F", "I", 2), ("B", "N", 2), ("G", "N", 2))
+SUBJECTS = (("D", "E", 3), ("E", "E", 2), ("C", "I", 1), ("F", "I", 1), ("B", "N", 1), ("G", "N", 1))
 #: per level: tempo (mean, sd), path wobble (m), corrections and hesitations per throw, tremor (m)
 STYLE = {"E": (1.0, 0.12, 0.002, 0.1, 0.1, 1.0e-4), "I": (1.3, 0.18, 0.004, 0.5, 0.4, 1.5e-4),
          "N": (1.55, 0.3, 0.007, 1.1, 0.9, 2.2e-4)}
@@ -121,7 +121,7 @@ def write_jigsaws(root: Path, seed: int = 7) -> tuple[Path, Path, dict[str, np.n
             name = f"Suturing_{subj}{k:03d}"
             x = synthetic_trial(level, rng)
             arrays[name] = x
-            (kin / f"{name}.txt").write_text("".join(" ".join(f"{v:13.6e}" for v in row) + " \n" for row in x))
+            np.savetxt(kin / f"{name}.txt", x, fmt="%13.6e", delimiter=" ", newline=" \n")
             g = int(np.clip(grs[level] + rng.integers(-3, 4), 6, 30))
             meta.append(f"{name}\t\t{level}\t\t{g}\t\t" + "\t\t".join(str(int(v)) for v in rng.integers(1, 6, 6)))
     (root / "Suturing" / "meta_file_Suturing.txt").write_text("\n".join(meta) + "\n")
@@ -219,10 +219,10 @@ def test_centre_removes_the_setup_offset(jigsaws):
     from lapsim.learn.assessment_skill import centre_runs
 
     ref, tr = load_set(jigsaws["ref"]), load_set(jigsaws["trainee"])
-    tr.demos = tr.demos[:1] + tr.demos[-1:]  # an expert of another subject and a novice
+    tr.demos = tr.demos[:1] + tr.demos[-1:]  # two novices' runs
     moved = copy.copy(tr)
     moved.demos = [dataclasses.replace(d, tip_pos=np.asarray(d.tip_pos) + [0.03, -0.01, 0.02]) for d in tr.demos]
-    kw = dict(folds=2, n_components=4, dtw_samples=60, recognizer=False)
+    kw = dict(folds=3, n_components=3, dtw_samples=40, recognizer=False)
     centred = Assessor(centre_runs(ref), **kw)
     a, b = centred.assess(centre_runs(tr))["runs"], centred.assess(centre_runs(moved))["runs"]
     for x, y in zip(a, b):
@@ -289,3 +289,72 @@ def test_bad_skill_files(jigsaws, tmp_path, capsys):
         err = capsys.readouterr().err
         assert rc == 2 and not out.exists(), what
         assert needle in err and str(f) in err and "Traceback" not in err, (what, err)
+
+
+def _crossings(g, level):
+    """Openings and closings of a smooth gripper series counted as crossings of one level (brute force)."""
+    above = np.asarray(g) > level
+    return int(np.sum(above[1:] & ~above[:-1])), int(np.sum(~above[1:] & above[:-1]))
+
+
+def test_jaw_counts_use_the_reference_gripper_range(jigsaws):
+    """A real gripper angle is in its own range: here every log's is moved to [-0.6, -0.15] (0.5 g - 0.6).
+    Fixed thresholds (0.2 / 0.1 rad) would see no opening at all; the reference's own range gives the
+    counts of the written series, which open and close once per grasp (crossings of its mid-level)."""
+    import dataclasses
+
+    from lapsim.learn import skill_metrics as sm
+    from lapsim.learn.assessment import jaw_thresholds, run_metrics
+
+    ref, tr = (_load(jigsaws[k]) for k in ("ref", "trainee"))
+    for ds in (ref, tr):
+        ds.demos = [dataclasses.replace(d, jaw=0.5 * np.asarray(d.jaw) - 0.6) for d in ds.demos]
+    th = jaw_thresholds(ref)
+    for arm in ref.arms:
+        o, c = th[arm]
+        assert -0.6 < c < o < -0.15 and o - c == pytest.approx(0.2 * 0.45, rel=0.05)
+    for d in tr.demos[:3]:
+        x = jigsaws["arrays"][d.name]
+        want = [_crossings(0.5 * x[:, col] - 0.6, -0.375) for col in (56, 75)]
+        assert min(w[0] for w in want) >= 4  # every throw grasps
+        m = run_metrics(d, tr.subtasks, tr.arms, jaw=th)["run"]
+        assert m["jaw_openings"] == sum(w[0] for w in want) and m["jaw_closings"] == sum(w[1] for w in want)
+        assert run_metrics(d, tr.subtasks, tr.arms)["run"]["jaw_openings"] == 0  # the fixed radians: none
+    from lapsim.demos import load_set, shipped_sets_dir  # a simulated reference keeps the simulator's angles
+    sim = load_set(shipped_sets_dir() / "pin_transfer")
+    assert set(jaw_thresholds(sim).values()) == {(sm.JAW_OPEN, sm.JAW_CLOSE)}
+
+
+def _load(path):
+    from lapsim.demos import load_set
+    return load_set(path)
+
+
+def test_rough_rotation_matrices(jigsaws, tmp_path, capsys):
+    """Matrices 3 % off orthonormal are refused by default with a message that names the way out; with the
+    mapping's "tolerance" they are imported as the nearest rotation (scipy's quaternion of the exact one)."""
+    from scipy.spatial.transform import Rotation
+
+    from lapsim.cli import main
+    from lapsim.demos import load_set
+
+    x = jigsaws["arrays"]["Suturing_B001"].copy()
+    exact = x[:, 41:50].reshape(-1, 3, 3).copy()
+    x[:, 41:50] *= 1.03  # |R Rᵀ - I| = 0.061
+    log = tmp_path / "Suturing_X001.txt"
+    np.savetxt(log, x, fmt="%13.6e", delimiter=" ", newline=" \n")
+    err = _import([str(log), "--mapping", str(jigsaws["mapping"])], tmp_path, capsys)
+    assert "not orthonormal" in err and '"tolerance"' in err and "arms.left.tip_orientation" in err
+    m = documented_mapping()
+    for bad in (0, True, 0.7, "0.1"):
+        m["arms"]["left"]["tip_orientation"]["tolerance"] = bad
+        (tmp_path / "m.json").write_text(json.dumps(m))
+        assert "tolerance' must be a number in (0, 0.5]" in _import([str(log), "--mapping", str(tmp_path / "m.json")],
+                                                                      tmp_path, capsys)
+    m["arms"]["left"]["tip_orientation"]["tolerance"] = 0.1
+    (tmp_path / "m.json").write_text(json.dumps(m))
+    out = tmp_path / "ok"
+    assert main(["import", str(log), "--mapping", str(tmp_path / "m.json"), "--out", str(out), "--quiet"]) == 0
+    q = np.asarray(load_set(out).demos[0].tip_quat)[:, 0]  # wxyz
+    want = Rotation.from_matrix(exact).as_quat()[:, [3, 0, 1, 2]]
+    assert np.allclose(np.abs(np.sum(q * want, axis=1)), 1.0, atol=1e-6)

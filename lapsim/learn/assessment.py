@@ -37,7 +37,7 @@ import numpy as np
 from lapsim.errors import LapsimError
 from lapsim.learn import skill_metrics as sm
 
-__all__ = ["RUN_METRICS", "SUBTASK_METRICS", "ABS_FLOOR", "GRADES", "run_metrics", "check_compatible",
+__all__ = ["jaw_thresholds", "RUN_METRICS", "SUBTASK_METRICS", "ABS_FLOOR", "GRADES", "run_metrics", "check_compatible",
            "ModelMetrics", "gmm_log_density", "assess", "Assessor", "grade", "format_table", "WHOLE_RUN"]
 
 # metric family -> (weight in the score, sign: +1 more is worse, -1 more is better, unit)
@@ -124,15 +124,42 @@ def _block(t, tips: list[np.ndarray], arms: Sequence[str]) -> dict[str, float]:
     return out
 
 
+def jaw_thresholds(reference) -> dict[str, tuple[float, float]]:
+    """Per arm, the (open above, closed below) jaw angles of the hysteresis that counts openings.
+
+    A simulated set uses the simulator's fixed angles (``JAW_OPEN``/``JAW_CLOSE`` rad: its jaws close on a
+    needle or tissue near 0 and open past 0.3 rad). An imported set (a real log) keeps its gripper in its own
+    units and range (the JIGSAWS slave gripper angle is not the simulator's jaw), so there they come from the
+    reference's own data: with lo and hi the 5th and 95th percentiles of the arm's jaw over every reference
+    run, open above lo + 0.6 (hi - lo) and closed below lo + 0.4 (hi - lo). An arm whose jaw is filled or
+    constant in every run gets the fixed angles (its counts are absent anyway)."""
+    out = {}
+    imported = [isinstance(d.meta, dict) and isinstance(d.meta.get("import"), dict) for d in reference]
+    for a, arm in enumerate(reference.arms):
+        out[arm] = (sm.JAW_OPEN, sm.JAW_CLOSE)
+        if not any(imported):
+            continue
+        x = [np.asarray(d.jaw, dtype=np.float64)[:, a] for d in reference if _has_jaw(d, a, arm)]
+        x = np.concatenate(x) if x else np.zeros(0)
+        x = x[np.isfinite(x)]
+        if x.size < 2:
+            continue
+        lo, hi = (float(v) for v in np.percentile(x, [5.0, 95.0]))
+        if hi - lo > 1e-9:
+            out[arm] = (lo + 0.6 * (hi - lo), lo + 0.4 * (hi - lo))
+    return out
+
+
 def run_metrics(demo, subtasks: Sequence[str], arms: Sequence[str], *, clutch: bool = True,
-                where: str | None = None) -> dict[str, Any]:
+                where: str | None = None, jaw: dict | None = None) -> dict[str, Any]:
     """The standard metrics of one demonstration: ``{"run": {key: value}, "subtasks": {name: {key: value}}}``.
 
     Keys are ``family`` or ``family.arm``; NaN marks an absent value. ``clutch=False``: the clutch is not
     recorded (``clutch_uses`` absent); it is also absent for a run whose importer filled every arm's clutch,
     and a jaw that was filled or is constant counts no transitions (``jaw_*`` absent when no arm has one).
     Economy of motion of the run is the sum of the subtasks' path lengths over the sum of their
-    straight-line distances (per tip). ``where`` names the run's file in messages.
+    straight-line distances (per tip). ``where`` names the run's file in messages. ``jaw``: per arm the
+    (open above, closed below) angles of the jaw counts (:func:`jaw_thresholds`; default the fixed ones).
     """
     where = where or _where(demo)
     t = np.asarray(demo.t, dtype=np.float64)
@@ -161,7 +188,8 @@ def run_metrics(demo, subtasks: Sequence[str], arms: Sequence[str], *, clutch: b
     else:
         run["bimanual_dexterity"] = math.nan
     jaws = [a for a, arm in enumerate(arms) if _has_jaw(demo, a, arm)]
-    counts = [sm.jaw_transitions(np.asarray(demo.jaw)[:, a]) for a in jaws]
+    counts = [sm.jaw_transitions(np.asarray(demo.jaw)[:, a], *(jaw or {}).get(arms[a], (sm.JAW_OPEN, sm.JAW_CLOSE)))
+              for a in jaws]
     run["jaw_openings"] = float(sum(c[0] for c in counts)) if jaws else math.nan
     run["jaw_closings"] = float(sum(c[1] for c in counts)) if jaws else math.nan
     kinds = Counter(str(e.kind) for e in demo.events)
@@ -400,6 +428,7 @@ class Assessor:
                 W[k] = (float(w), W[k][1], W[k][2])
         self.W, self.reference, self.labelled = W, reference, bool(labelled)
         self.arms = tuple(reference.arms)
+        self.jaw = jaw_thresholds(reference)
         self.subtasks = tuple(reference.subtasks) if labelled else (WHOLE_RUN,)
         self.ref = [self._metrics(d, reference) for d in reference]
         self.providers: list = []
@@ -426,7 +455,7 @@ class Assessor:
         if not self.labelled:
             d = dataclasses.replace(d, label=np.zeros(len(d.t), dtype=np.int64))
         # the clutch is counted in every run; assess() drops it where no run of either set uses it
-        return run_metrics(d, self.subtasks, self.arms, clutch=True, where=_file(ds, d))
+        return run_metrics(d, self.subtasks, self.arms, clutch=True, where=_file(ds, d), jaw=self.jaw)
 
     def assess(self, trainee) -> dict[str, Any]:
         """The report of every run of ``trainee`` (see :func:`assess`)."""
@@ -491,6 +520,7 @@ class Assessor:
                             for k, (w, s, u) in W.items()},
                 "sd_floor_relative": REL_FLOOR, "grades": [[g, (None if math.isinf(h) else h)] for g, h in GRADES],
                 "idle_speed_m_s": sm.IDLE_SPEED, "jaw_open_rad": sm.JAW_OPEN, "jaw_close_rad": sm.JAW_CLOSE,
+                "jaw_thresholds": {arm: {"open_above": o, "closed_below": c} for arm, (o, c) in self.jaw.items()},
                 "error_events": list(sm.ERROR_EVENTS), "model": {
                     **self.settings,
                     "reference_model": next((p.describe() for p in providers if hasattr(p, "parts")), None),

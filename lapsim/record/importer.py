@@ -52,7 +52,8 @@ _ARM_KEYS = {"joints", "joint_velocities", "tip_position", "tip_orientation", "j
              "tip_angular_velocity", "master_position", "master_orientation", "clutch"}
 MAX_CSV_BYTES = 2**30  # one log file
 QUAT_IMPORT_TOLERANCE = 1e-2  # |‖q‖ - 1| accepted in a log (then normalised); more is a bad quaternion
-ROTATION_TOLERANCE = 1e-2  # max |R Rᵀ - I| accepted in a log (then re-orthonormalised)
+ROTATION_TOLERANCE = 1e-2  # max |R Rᵀ - I| accepted in a log (then re-orthonormalised) ...
+MAX_ROTATION_TOLERANCE = 0.5  # ... unless the mapping's matrix gives its own "tolerance", at most this
 
 
 # --------------------------------------------------------------------------------------------------
@@ -172,10 +173,14 @@ class _Mapping:
             cols, _ = self._cols(spec["quaternion"], f"{field}.quaternion", 4, {"-": 1.0}, "-")
             return {"kind": "quaternion", "order": order, "columns": cols}
         if "matrix" in spec and "quaternion" not in spec:
-            if set(spec) - {"matrix"}:
-                raise LapsimError(f"{w}: field '{field}' knows only 'matrix'")
+            if set(spec) - {"matrix", "tolerance"}:
+                raise LapsimError(f"{w}: field '{field}' knows only 'matrix' and 'tolerance'")
             cols, _ = self._cols(spec["matrix"], f"{field}.matrix", 9, {"-": 1.0}, "-")
-            return {"kind": "matrix", "columns": cols}
+            tol = spec.get("tolerance", ROTATION_TOLERANCE)
+            if isinstance(tol, bool) or not isinstance(tol, (int, float)) or not 0 < tol <= MAX_ROTATION_TOLERANCE:
+                raise LapsimError(f"{w}: field '{field}.tolerance' must be a number in (0, {MAX_ROTATION_TOLERANCE:g}] "
+                                  f"(the largest |R Rᵀ - I| accepted), got {tol!r}")
+            return {"kind": "matrix", "columns": cols, "tolerance": float(tol)}
         raise LapsimError(f"{w}: field '{field}' needs exactly one of 'quaternion' or 'matrix'")
 
     def _arm(self, arm, spec):
@@ -354,11 +359,14 @@ def _orientation_quats(table: _Table, spec: dict, field: str, mapping: Path) -> 
         R = v[ok].reshape(-1, 3, 3)
         err = np.abs(R @ np.swapaxes(R, -1, -2) - np.eye(3)).max(axis=(1, 2)) if R.size else np.zeros(0)
         det = np.linalg.det(R) if R.size else np.zeros(0)
-        bad = (err > ROTATION_TOLERANCE) | (det <= 0)
+        tol = spec.get("tolerance", ROTATION_TOLERANCE)
+        bad = (err > tol) | (det <= 0)
         if np.any(bad):
             i = int(np.flatnonzero(ok)[np.argmax(bad)])
             why = "a reflection (determinant < 0)" if det[np.argmax(bad)] <= 0 else (
-                f"not orthonormal (|R Rᵀ - I| = {err[np.argmax(bad)]:.3g})")
+                f"not orthonormal (|R Rᵀ - I| = {err[np.argmax(bad)]:.3g} > {tol:g}; a log of rounded or drifting "
+                f"matrices: give the mapping's '{field}' a larger \"tolerance\" (they are then re-orthonormalised), "
+                f"or leave '{field}' out (orientation filled as identity; lapsim assess uses tip positions only)")
             raise LapsimError(f"{table.path}: data row {i + 1}, columns {spec['columns'][0]}..{spec['columns'][-1]} "
                               f"({field}): the rotation matrix is {why}")
         if R.size:
