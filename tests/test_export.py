@@ -196,6 +196,9 @@ def test_robomimic_layout_and_agreement_with_the_lerobot_export(exports):
         assert demos == [f"demo_{i}" for i in range(N_EPISODES)]
         assert int(data.attrs["total"]) == sum(int(data[d].attrs["num_samples"]) for d in demos)
         assert [m.decode() for m in f["mask/train"][:]] == demos and f["mask/valid"].shape == (0,)
+        # both shipped episodes succeed through the env as they did when recorded
+        assert [m.decode() for m in f["mask/faithful"][:]] == demos
+        assert all(bool(data[d].attrs["faithful"]) and bool(data[d].attrs["source_success"]) for d in demos)
         lr_data = pq.read_table(lr / "data/chunk-000/file-000.parquet").to_pydict()
         ep_index = np.asarray(lr_data["episode_index"])
         lay = json.loads(data.attrs["lapsim"])["observation_layout"]
@@ -286,3 +289,39 @@ def test_a_failed_write_leaves_no_output_and_no_temporary(tmp_path, monkeypatch)
     assert short.success
     with pytest.raises(LapsimError, match="--format"):
         export_set(SOURCE, "hdf5", out)
+
+
+def test_an_episode_that_does_not_reproduce_its_recording_is_flagged(tmp_path, capsys, monkeypatch):
+    """Only the first second of each demonstration is played, which cannot finish the task: the first
+    (recorded as a success) is not faithful, the second (declared failed here) fails there too, so it is;
+    the export says which in one warning line, in meta/lapsim.json and in the robomimic attrs and mask."""
+    import lapsim.export.episodes as episodes
+
+    def first_second(job):
+        task, t, qpos, label, js, name, index, success, _video = job
+        keep = t - t[0] <= 1.0
+        return episodes.play_demonstration(task, t[keep], qpos[keep], label[keep], jitter_seed=js, name=name,
+                                           index=index, source_success=success and index == 0)
+
+    monkeypatch.setattr(episodes, "play_job", first_second)
+    source = load_set(SOURCE)
+    assert source.demos[0].success and source.demos[1].success
+    lr, rm = tmp_path / "lr", tmp_path / "rm"
+    assert main(["export", str(SOURCE), "--format", "lerobot", "--out", str(lr), "--max-episodes", "2",
+                 "--quiet"]) == 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("lapsim export: warning: episode ") and source.demos[0].name in err[0]
+    assert "succeeded" in err[0] and "did not succeed" in err[0] and "'faithful': false" in err[0]
+    eps = json.loads((lr / "meta" / "lapsim.json").read_text())["episodes"]
+    assert [(e["source_success"], e["success"], e["faithful"]) for e in eps] == [(True, False, False),
+                                                                                 (False, False, True)]
+    assert main(["export", str(SOURCE), "--format", "robomimic", "--out", str(rm), "--max-episodes", "2",
+                 "--quiet"]) == 0
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1
+    with h5py.File(rm / "low_dim.hdf5", "r") as f:
+        g0, g1 = f["data/demo_0"], f["data/demo_1"]
+        assert not g0.attrs["faithful"] and g0.attrs["source_success"] and not g0.attrs["success"]
+        assert g1.attrs["faithful"] and not g1.attrs["source_success"]
+        # the env's own verdict, read off the rewards and dones written, agrees: no success bonus, no termination
+        assert int(np.sum(g0["dones"][:])) == 1 and float(np.sum(g0["rewards"][:])) < 1.0
+        assert [m.decode() for m in f["mask/faithful"][:]] == ["demo_1"]

@@ -58,4 +58,9 @@ def run(args: argparse.Namespace) -> int:
     for recorded, now in s.scene_mismatch:
         print(f"lapsim export: warning: the set was recorded on the scene {recorded!r}, {s.env_id} plays "
               f"{now!r}; its replays there may not do what the recording did", file=sys.stderr)
+    for name, recorded, now, progress in s.unfaithful:
+        print(f"lapsim export: warning: episode {name}: the recording {'succeeded' if recorded else 'failed'}, its "
+              f"replay through {s.env_id} {'succeeded' if now else 'did not succeed'} (progress {progress:.2f} at "
+              f"the end); marked 'faithful': false (meta/lapsim.json, robomimic demo attrs and mask/faithful)",
+              file=sys.stderr)
     return 0

@@ -36,6 +36,9 @@ class ExportSummary:
     n_success: int  # episodes whose environment reported success at their end
     wall_s: float
     scene_mismatch: tuple = ()  # (recorded scene, the env's scene) where the set names another scene
+    #: episodes whose replay through the env did not reproduce the recorded outcome: (name, recorded
+    #: success, success in the env, the env's final progress)
+    unfaithful: tuple = ()
 
 
 def requirement(fmt: str) -> None:
@@ -126,7 +129,7 @@ def export_set(set_dir: str | os.PathLike, fmt: str, out: str | os.PathLike, *, 
         "observation_layout": {k: list(v) for k, v in layout.obs_layout.items()}, "subtasks": list(demoset.subtasks),
         "env_scene": layout.scene, "env_scene_hash": layout.scene_hash,
         "episodes": [{"name": e.name, "jitter_seed": e.jitter_seed, "frames": len(e),
-                      "success": bool(e.success[-1]) if len(e) else False, "source_success": e.source_success,
+                      "success": e.env_success, "source_success": e.source_success, "faithful": e.faithful,
                       "source_scene": (d.meta or {}).get("scene"), "source_scene_hash": (d.meta or {}).get("scene_hash")}
                      for e, d in zip(episodes, demos)],
     }
@@ -156,7 +159,9 @@ def export_set(set_dir: str | os.PathLike, fmt: str, out: str | os.PathLike, *, 
     return ExportSummary(out_dir=out, format=fmt, env_id=layout.env_id, n_episodes=len(episodes),
                          n_frames=sum(len(e) for e in episodes),
                          n_success=sum(1 for e in episodes if len(e) and e.success[-1]),
-                         wall_s=time.perf_counter() - t0, scene_mismatch=mismatch)
+                         wall_s=time.perf_counter() - t0, scene_mismatch=mismatch,
+                         unfaithful=tuple((e.name, e.source_success, e.env_success,
+                                           float(e.info.get("final_progress", 0.0))) for e in episodes if not e.faithful))
 
 
 def _umask() -> int:

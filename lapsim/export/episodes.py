@@ -134,6 +134,19 @@ class Episode:
         return int(self.actions.shape[0])
 
     @property
+    def env_success(self) -> bool:
+        """The environment's success after the last step."""
+        return bool(self.success[-1]) if len(self) else False
+
+    @property
+    def faithful(self) -> bool:
+        """Whether playing the recorded joints through the environment reproduced the demonstration's
+        outcome (success there as in the recording). An unfaithful episode's actions are still the ones the
+        environment was given, and its observations what it did with them, but they do not show the task
+        being done as the demonstration did it: a learner should leave it out (robomimic ``mask/faithful``)."""
+        return self.env_success == bool(self.source_success)
+
+    @property
     def dones(self) -> np.ndarray:
         """1 where the episode ends after the step: terminated, truncated, or the last step."""
         d = self.terminated | self.truncated

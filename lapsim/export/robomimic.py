@@ -10,13 +10,15 @@ One file ``low_dim.hdf5``::
     data/demo_<i>/obs/<key>   (N, ...) observation before the step
     data/demo_<i>/next_obs/<key>  (N, ...) observation after it
     mask/train, mask/valid    demo names (filter keys), every demo in train, none held out
+    mask/faithful             the demos whose replay through the env reproduced the recorded outcome
 
 Observation keys: ``flat`` (the environment's whole observation vector, the key robomimic's gym wrapper
 ``EnvGym`` gives its observations) and one key per part of the environment's ``obs_layout`` (``qpos``,
 ``qvel``, ``tip_pos_<arm>``, ``tip_quat_<arm>``, ``jaw``, ``features``, ``phase``). ``env_args`` names the
 gymnasium id with ``type`` 2 (robomimic's ``EnvType.GYM_TYPE``) and ``env_kwargs`` ``{"jitter": false}``
 (the recorded demonstrations are on the nominal scene). Extra attributes on ``data``: ``lapsim`` (JSON:
-the source set, joint and observation names), ``success`` and ``source_name`` on each demo.
+the source set, joint and observation names), ``success`` (the env's, at the last step), ``source_success``
+(the recording's), ``faithful`` (the two agree) and ``source_name`` on each demo.
 """
 
 from __future__ import annotations
@@ -54,12 +56,14 @@ def write_robomimic(root: Path, episodes: Sequence[Episode], layout: EnvLayout, 
     with h5py.File(path, "w", track_order=True) as f:
         data = f.create_group("data", track_order=True)
         total = 0
-        names = []
+        names, faithful = [], []
         for i, ep in enumerate(episodes):
             g = data.create_group(f"demo_{i}", track_order=True)
             n = len(ep)
             g.attrs["num_samples"] = n
-            g.attrs["success"] = bool(ep.success[-1]) if n else False
+            g.attrs["success"] = ep.env_success
+            g.attrs["source_success"] = bool(ep.source_success)
+            g.attrs["faithful"] = ep.faithful
             g.attrs["source_name"] = ep.name
             kw = {"compression": "gzip", "compression_opts": 4}
             g.create_dataset("actions", data=ep.actions.astype(np.float32), **kw)
@@ -72,10 +76,14 @@ def write_robomimic(root: Path, episodes: Sequence[Episode], layout: EnvLayout, 
                     og.create_dataset(obs_key(part), data=values[:, a:b], **kw)
             total += n
             names.append(f"demo_{i}")
+            if ep.faithful:
+                faithful.append(f"demo_{i}")
         data.attrs["total"] = total
         data.attrs["env_args"] = json.dumps(args)
         data.attrs["lapsim"] = json.dumps(lapsim_meta)
         mask = f.create_group("mask")
         mask.create_dataset("train", data=np.array(names, dtype="S"))  # bytes, as robomimic decodes them
         mask.create_dataset("valid", data=np.array([], dtype="S1"))
+        # a filter key (robomimic's --filter_key): the demos whose replay reproduced the recorded outcome
+        mask.create_dataset("faithful", data=np.array(faithful, dtype="S") if faithful else np.array([], dtype="S1"))
     return args
