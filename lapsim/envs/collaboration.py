@@ -100,11 +100,20 @@ class CollaborationWrapper(gymnasium.Wrapper):
             each recognizer's ``arms`` when it was fitted with them).
         settle: seconds after the motion's last sample before control returns.
         ik_tolerance: the largest IK position error (m) accepted along the motion.
+        executor: where the learned motion cannot be played as it is (the physical suture, whose needle in
+            the tissue only turns about its own arc), an object that confirms each recognised completion
+            from the physics, ``ready(scene, pair)`` -> ``"now"`` (take over), ``"wait"`` (not yet: the
+            trigger is put off, counted in ``refused``) or ``"past"`` (the operator has done it: the pair is
+            skipped, listed in ``skipped``), and performs the takeover, ``start(scene, pair, arm, poses,
+            duration)`` -> an iterator of :class:`lapsim.tasks.base.Command` whose targets of ``arm`` are
+            played one per control step (``poses``: the learned motion placed at the tip by Eq. 4).
+            :class:`lapsim.replay.suture.SutureTakeover` is the suture's.
     """
 
     def __init__(self, env, recognizers: Sequence[CompletionRecognizer], motions: Sequence[Any], arm_map,
                  delta: float = 1.0, beta: float = 0.9, *, rate: float | None = None, motion_rate: float | None = None,
-                 obs_arms: Sequence[str] | None = None, settle: float = 0.1, ik_tolerance: float = 2e-3):
+                 obs_arms: Sequence[str] | None = None, settle: float = 0.1, ik_tolerance: float = 2e-3,
+                 executor: Any = None):
         super().__init__(env)
         base = _unwrapped(env)
         self.base = base
@@ -154,6 +163,11 @@ class CollaborationWrapper(gymnasium.Wrapper):
             self.obs_arms.append(tuple(oa))
         self.settle = float(settle)
         self.ik_tolerance = float(ik_tolerance)
+        if executor is not None and not (callable(getattr(executor, "ready", None))
+                                         and callable(getattr(executor, "start", None))):
+            raise LapsimError("CollaborationWrapper: executor must have ready(scene, pair) and "
+                              "start(scene, pair, arm, poses, duration) methods")
+        self.executor = executor
         self._ik: dict[str, Any] = {}
         self._scene_id = None
         self._reset_state()
@@ -164,6 +178,8 @@ class CollaborationWrapper(gymnasium.Wrapper):
         self.pair = 0
         self.triggers: list[tuple[float, int]] = []
         self.ik_failures: list[str] = []
+        self.refused = 0  # recognised completions the executor's physics check put off ("wait")
+        self.skipped: list[int] = []  # pairs the executor found already past (no takeover)
         self.last_automated = -1  # the last automated subtask executed (2 i + 1), -1 before any
         self._plan = None
         self._start_pair()
@@ -212,6 +228,11 @@ class CollaborationWrapper(gymnasium.Wrapper):
         motion = self.motions[self.pair]
         T_in, R_in = scene.tip_pose(arm)
         poses = execute_relative(motion.normalized, T_in, R_in)
+        if self.executor is not None:
+            commands = self.executor.start(scene, self.pair, arm, poses, motion.duration)
+            self._plan = {"arm": arm, "t0": scene.time, "commands": commands, "done_at": None,
+                          "rate": motion.rate, "duration": motion.duration, "poses": poses}
+            return
         ik, cols = self._iks(arm)
         sl = base.arm_slices[arm]
         start = base.targets()[sl].copy()
@@ -238,6 +259,8 @@ class CollaborationWrapper(gymnasium.Wrapper):
     def _automatic_action(self, action: np.ndarray) -> np.ndarray:
         base = self.base
         plan = self._plan
+        if "commands" in plan:
+            return self._executor_action(action)
         s = base.scene.time + base.control_dt - plan["t0"]
         u = float(np.clip(s * plan["rate"], 0.0, plan["q"].shape[0] - 1))
         i = min(int(np.floor(u)), plan["q"].shape[0] - 2) if plan["q"].shape[0] > 1 else 0
@@ -251,6 +274,27 @@ class CollaborationWrapper(gymnasium.Wrapper):
         sl = base.arm_slices[plan["arm"]]
         out[sl] = auto[sl]
         return out
+
+    def _executor_action(self, action: np.ndarray) -> np.ndarray:
+        """The executor's next command for the pair's arm (the arm holds once its commands are done)."""
+        base, plan = self.base, self._plan
+        out = np.asarray(action, dtype=np.float32).copy()
+        sl = base.arm_slices[plan["arm"]]
+        out[sl] = 0.0
+        if plan["done_at"] is None:
+            cmd = next(plan["commands"], None)
+            if cmd is None:
+                plan["done_at"] = base.scene.time
+            else:
+                out[sl] = base.action_for_targets({plan["arm"]: cmd.targets[plan["arm"]]})[sl]
+        return out
+
+    def _automation_over(self) -> bool:
+        plan = self._plan
+        t = self.base.scene.time
+        if "commands" in plan:
+            return plan["done_at"] is not None and t - plan["done_at"] >= self.settle - 1e-9
+        return t - plan["t0"] >= plan["duration"] + self.settle - 1e-9
 
     def automation_progress(self) -> float:
         if self.mode != "automatic" or self._plan is None:
@@ -276,6 +320,16 @@ class CollaborationWrapper(gymnasium.Wrapper):
         if self._next_sample < scene.time:  # fell behind (a long control step): sample from now on
             self._next_sample = scene.time + self._period
         if len(self._buf) == self._n_delta and self.theta_mean > self.beta:
+            if self.executor is not None:
+                state = self.executor.ready(scene, self.pair)
+                if state == "wait":  # the physics says the manual subtask is not over yet
+                    self.refused += 1
+                    return
+                if state == "past":  # the operator has done the automatable subtask already
+                    self.skipped.append(self.pair)
+                    self.pair += 1
+                    self._start_pair()
+                    return
             self.triggers.append((float(scene.time), 2 * self.pair + 1))
             self.mode = "automatic"
             self._plan_motion()
@@ -304,7 +358,7 @@ class CollaborationWrapper(gymnasium.Wrapper):
             a = self._automatic_action(self.base._check_action(action))
         obs, reward, terminated, truncated, info = self.env.step(a)
         if self.mode == "automatic" and not (terminated or truncated):
-            if self.base.scene.time - self._plan["t0"] >= self._plan["duration"] + self.settle - 1e-9:
+            if self._automation_over():
                 self.last_automated = 2 * self.pair + 1
                 self.mode = "manual"
                 self.pair += 1

@@ -90,20 +90,25 @@ def analysed_arm(task, scene) -> str:
 
 
 def perform_condition(task_name: str, subject_name: str, seed: int, models=None, *, rate: float | None = None,
-                      jitter_seed: int | None = None, delta: float = 1.0, beta: float = 0.9) -> dict[str, Any]:
+                      jitter_seed: int | None = None, delta: float = 1.0, beta: float = 0.9,
+                      takeover: bool = True) -> dict[str, Any]:
     """One performance, manual (``models=None``) or with collaboration (``models``: a
     :class:`lapsim.envs.collaboration.CollaborationModels`). Returns the analysed master's positions (m), the
-    outcome, the time, the clutch count and the recognition triggers with their delays."""
+    outcome, the time, the clutch count and the recognition triggers with their delays. ``takeover``: on the
+    running suture, the machine's takeover is confirmed and performed on the physics
+    (:class:`lapsim.replay.suture.SutureTakeover`) instead of playing the learned motion as it is."""
     from lapsim.envs.core import LapsimEnv
     from lapsim.operators.subjects import Operator, subject
     from lapsim.tasks import get_task
     from lapsim.tasks.base import Sampler
+    from lapsim.replay.suture import takeover_for
     from lapsim.tasks.motion import OracleFailure
 
     task = get_task(task_name)
     proxy = _DeferredEnd(task)
     env = LapsimEnv(proxy, jitter=False)
-    w = env if models is None else models.wrap(env, delta=delta, beta=beta)
+    executor = takeover_for(task_name, task.control_rate) if (models is not None and takeover) else None
+    w = env if models is None else models.wrap(env, delta=delta, beta=beta, executor=executor)
     collab = models is not None
     try:
         w.reset(options={"jitter_seed": jitter_seed})
@@ -193,7 +198,10 @@ def perform_condition(task_name: str, subject_name: str, seed: int, models=None,
                 "failure": failure, "time": float(scene.time), "arm": arm,
                 "master_pos": arrays["master_pos"][:, a].copy(), "clutch_events": int(n_clutch),
                 "triggers": rows, "n_pairs": int(n_pairs),
-                "ik_failures": list(getattr(w, "ik_failures", [])) if collab else []}
+                "ik_failures": list(getattr(w, "ik_failures", [])) if collab else [],
+                "takeover_failures": list(executor.failures) if executor is not None else [],
+                "refused": int(getattr(w, "refused", 0)) if collab else 0,
+                "skipped": list(getattr(w, "skipped", [])) if collab else []}
     finally:
         w.close()
 
@@ -249,6 +257,9 @@ def _summary(task: str, folds: list[dict]) -> dict[str, Any]:
                           "mean_delay_s": float(np.mean(delays)) if delays else float("nan"),
                           "max_delay_s": float(np.max(delays)) if delays else float("nan")}
     res["ik_failures"] = sum(len(f["hmc"]["ik_failures"]) for f in folds)
+    res["takeover"] = {"failures": [x for f in folds for x in f["hmc"].get("takeover_failures", [])],
+                       "refused": int(sum(f["hmc"].get("refused", 0) for f in folds)),
+                       "skipped": int(sum(len(f["hmc"].get("skipped", [])) for f in folds))}
     res["fit_s"] = float(np.mean([f["fit_s"] for f in folds]))
     fb = [x for f in folds for x in f.get("recognizer_fallbacks", []) if x]
     res["recognizer_fallbacks"] = {"n": len(fb), "of": sum(len(f.get("recognizer_fallbacks", [])) for f in folds),
@@ -418,6 +429,12 @@ def format_hmc_table(result: dict[str, Any]) -> str:
             lines.append(f"  recognizers refitted after EM failed: {fb['n']} of {fb['of']} ({', '.join(fb['used'])})")
         if r["ik_failures"]:
             lines.append(f"  learned motions cut short by IK: {r['ik_failures']}")
+        tk = r.get("takeover")
+        if tk and (tk["refused"] or tk["skipped"] or tk["failures"]):
+            lines.append(f"  takeovers confirmed on the physics: {tk['refused']} recognised completions put off "
+                         f"(the needle not yet out or still held by the RT), {tk['skipped']} pairs found done")
+            for f in tk["failures"]:
+                lines.append(f"  takeover failure: {f}")
         for f in m["failures"] + h["failures"]:
             lines.append(f"  failure: {f}")
     lines.append("")
