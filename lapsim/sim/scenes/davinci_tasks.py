@@ -169,11 +169,15 @@ def build_running_suture(seed: int | None = None, jitter: float | None = None, t
 #: the physical needle's mass (kg): MuJoCo's contacts on the real 1 g wire are too soft to load a
 #: tissue tile to the 0.7 N puncture force before slipping (measured on the suture bench)
 TISSUE_NEEDLE_MASS = 0.01
-#: where the endoscope of the physical-suture scene is (task frame, m) and what it looks at: 10 cm from
-#: the pad, looking down at 65 deg between the tools (they stay below the stitches in the frame), so
-#: that the parked needle's 20 mm chord spans 81 px of a 640 x 480 frame (fovy 60)
-TISSUE_CAMERA_EYE = (0.0, -0.04, 0.105)
+#: where the endoscope of the physical-suture scene is (task frame, m), what it looks at and its fovy
+#: (deg): 13 cm from the incision, looking down at 55 deg from between and just behind the PSMs' remote
+#: centres, so that their shafts enter from the frame's sides instead of lying over the far row of
+#: marks (at 10 cm and 65 deg the right shaft hid the exit marks at the puncture, and the left arm
+#: filled the top of the end frame); the pad fills the frame's width, and the
+#: needle spans 102 px of a 640 x 480 frame parked (tests/test_suture_view.py asks the rendering)
+TISSUE_CAMERA_EYE = (0.0, -0.075, 0.118)
 TISSUE_CAMERA_TARGET = (0.0, 0.0, 0.012)
+TISSUE_CAMERA_FOVY = 42.0
 TISSUE_PARK_LIFT = 0.01
 #: the physical suture's thread (m, anchor to the needle's swage): the three stitches take ~0.11 m of it
 #: through their holes and across the pad, so the last stitch is pulled shut with the needle ~4 cm from
@@ -219,6 +223,7 @@ def build_running_suture_tissue(seed: int | None = None, jitter: float | None = 
     cam = spec.camera("endoscope")
     cam.pos = frame.point(TISSUE_CAMERA_EYE)
     cam.quat = frame.orientation(_look_at_quat(TISSUE_CAMERA_EYE, TISSUE_CAMERA_TARGET))
+    cam.fovy = TISSUE_CAMERA_FOVY
     proxies = [add_grasp(spec, arm, needle.grip_bodies, jaw_joint=f"{arm}/jaw") for arm in arms]
     proxies.append(add_needle_park(spec, needle.body, pad.base_body))
     proxies.append(puncture.add_suture_proxy(spec, pad, thread, needle_body=needle.body, tip_site=needle.tip_site,
