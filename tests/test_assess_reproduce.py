@@ -92,6 +92,13 @@ def test_a_tiny_run_records_and_prints_the_figures(tmp_path, capsys):
         assert f["runs"] - f["failed"] == 1
         assert len(t["scores"][lv]) == len(t["times"][lv]) == f["runs"] - f["unscored"]
     assert sorted(p.name for p in (tmp_path / "work" / "tissue_division").iterdir()) == ["S2", "S3", "reference_S2"]
+    # the same --work with another seed: its folders hold other recordings; one line naming --work, nothing changed
+    before = out.read_bytes()
+    rc = main(["reproduce", "assess", "--tasks", "tissue_division", "--n", "1", "--reference-n", "3", "--levels",
+               "S3,S2", "--seed", "7", "--work", str(tmp_path / "work"), "--out", str(out), "--quiet"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and f"--work {tmp_path / 'work'}" in err[0] and "field 'recording.seed'" in err[0]
+    assert "give a new --work folder" in err[0] and out.read_bytes() == before
 
 
 def test_spearman_gain_bootstrap():

@@ -120,8 +120,17 @@ def _record(task: str, n: int, out: Path, subject: str, seed: int, workers: int,
     from lapsim.record.produce import record_task
     out.parent.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    summary = record_task(task, n, out, subject_name=subject, seed=seed, workers=workers, progress=False,
-                          keep_failed=keep_failed)
+    try:
+        summary = record_task(task, n, out, subject_name=subject, seed=seed, workers=workers, progress=False,
+                              keep_failed=keep_failed)
+    except LapsimError as exc:
+        # a --work folder of an earlier run whose settings differ (another seed or profile, a changed scene, an
+        # older version's flags): never added to; this is the one line the command ends with (on stderr, so a
+        # log of stdout alone shows the progress lines and then nothing)
+        if "holds another recording" not in str(exc):
+            raise
+        raise LapsimError(f"--work {out.parent.parent}: {out} holds runs recorded with other settings ({exc}); give "
+                          f"a new --work folder, or delete {out} to record it again") from None
     if not summary.complete:
         raise LapsimError(f"{out}: only {summary.n_recorded} of {n} runs of {task} by {subject} succeeded")
     say(f"  {task}: {n} runs by {subject} in {time.perf_counter() - t0:.0f} s ({summary.n_reused} reused)")
