@@ -86,3 +86,32 @@ def test_reanchored_path_keeps_the_learned_detour():
     assert np.allclose(p, [0.0, 0.05, 0.0]) and np.allclose(q, q1)
     p, _ = path(0.5)
     assert np.allclose(p, [0.0, 0.025, 0.02], atol=1e-9)  # the bump of 20 mm at the middle, on the new chord
+
+
+def test_learned_average_sews_the_first_stitch_through_the_suture_loop(tmp_path):
+    """A whole-task averaged model learned from the shipped set, replayed by the suture loop on a perturbed
+    scene up to the end of subtask 1: stitch 1 is sewn (the proxy: done, threaded through both holes near
+    their marks), nothing tore, and the transports followed the learned paths."""
+    from lapsim.cli import main
+    from lapsim.replay.builders import make_plan
+    from lapsim.replay.perturb import perturbed_scene
+    from lapsim.replay.runner import _perturbation
+    from lapsim.replay.sources import load_models
+    from lapsim.replay.suture import SutureController
+    from lapsim.tasks.running_suture import HOLE_TOLERANCE
+
+    out = tmp_path / "avg.npz"
+    assert main(["learn", str(shipped_sets_dir() / "running_suture"), "--method", "average", "--out", str(out)]) == 0
+    task = get_task("running_suture")
+    plan = make_plan(load_models([out]))
+    scene = perturbed_scene(task, 3, _perturbation("wide"))
+    ctl = SutureController(task, plan.bundle, scene, stop_after=1)
+    res = ctl.run()
+    assert res["completed"] and not res["unstable"], res
+    st = suture_proxy(scene).stitches[0]
+    assert st.state == "done" and st.threaded
+    assert max(st.entry_error, st.exit_error) <= HOLE_TOLERANCE
+    assert not any(e.kind == "tear" for e in scene.events)
+    assert task.criteria(scene)["stitch 1 threaded in order"]
+    assert ctl.carries["learned"] >= 2
+    assert suture_proxy(scene).stitches[1].state == "open"  # it stopped after the first stitch

@@ -124,7 +124,10 @@ def replay(source: Any, task: Any, *, jitter_seed: int | None = None, demoset=No
     if jitter_seed is not None:
         initial["objects"] = _object_offsets(task, scene)
     if isinstance(plan, ObjectPlan):  # learned in the object frames: planned on this scene, closed loop
-        runner = ObjectController(task, plan.bundle, scene, settle=settle, record=record, record_every=record_every,
+        cls = ObjectController
+        if task.name == "running_suture" and not (closed_loop or {}).get("open_loop"):
+            from lapsim.replay.suture import SutureController as cls  # the needle's arc as confirmed actions
+        runner = cls(task, plan.bundle, scene, settle=settle, record=record, record_every=record_every,
                                   ik_tol_pos=ik_tol_pos, ik_tol_rot=ik_tol_rot, **(closed_loop or {}))
     else:
         runner = Controller(task, plan, scene, settle=settle, on_unreachable=on_unreachable, limit_tol=limit_tol,
@@ -157,7 +160,8 @@ def replay(source: Any, task: Any, *, jitter_seed: int | None = None, demoset=No
         limits={"n_clipped": runner.n_clipped, "n_violations": runner.n_violations, "violations": runner.violations,
                 "tolerance_of_span": limit_tol},
         plan=plan.summary(), initial_state=initial, frames=runner.frames, scene_obj=scene if record else None,
-        closed_loop=({"n_replans": runner.n_replans, "misses": runner.misses, "retries": runner.retries}
+        closed_loop=({"n_replans": runner.n_replans, "misses": runner.misses, "retries": runner.retries,
+                      **({"carries": runner.carries} if hasattr(runner, "carries") else {})}
                      if isinstance(runner, ObjectController) else None),
         planned=({"planned": runner.planned, "executed": runner.executed}
                  if isinstance(runner, ObjectController) and record else None))

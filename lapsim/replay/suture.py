@@ -35,6 +35,7 @@ import numpy as np
 from lapsim import geometry
 from lapsim.errors import LapsimError
 from lapsim.operators.subjects import Operator, subject
+from lapsim.replay.closed_loop import ObjectController
 from lapsim.sim.scene import Scene
 from lapsim.tasks.base import Command
 from lapsim.tasks.motion import OracleFailure
@@ -205,3 +206,105 @@ def takeover_for(task_name: str, control_rate: float = 100.0) -> SutureTakeover 
     """The physics-confirmed takeover of ``task_name``'s automated subtasks (the running suture's), or None
     where the learned motion is played as it is (Eq. 4)."""
     return SutureTakeover(control_rate) if task_name == "running_suture" else None
+
+
+# ---------------------------------------------------------------------------------------- whole-task replay
+def _nearest(path: np.ndarray, p: np.ndarray, lo: int = 0) -> int:
+    return lo + int(np.argmin(np.linalg.norm(path[lo:] - p, axis=1)))
+
+
+class _LearnedPerformance(_PadPerformance):
+    """The task's performance pieces with the tools' transports taken from the learned paths: each carry of a
+    tool follows the part of that tool's learned path (for this subtask, placed in the scene's object frames
+    by the closed loop) between the samples nearest where the tool is and where it must go, re-anchored at
+    both ends, in the learned time between those samples. A carry for which the learned path has no such
+    part (under ``MIN_SAMPLES`` samples between them, or ends in the wrong order) is the task's own move."""
+
+    MIN_SAMPLES = 3
+    TIME_RANGE = (0.5, 2.0)  # the learned time of a carry is kept within these factors of the task's own
+
+    def __init__(self, controller: "SutureController", scene: Scene, control_rate: float):
+        super().__init__(scene, machine_operator(), control_rate)
+        self.controller = controller
+        self.learned: dict[tuple[int, str], tuple[np.ndarray, float]] = {}
+        self.n_learned = 0
+        self.n_own = 0
+
+    def _learned_path(self, label: int, arm: str):
+        key = (label, arm)
+        if key not in self.learned:
+            part = self.controller.parts.get(label, {}).get(arm)
+            if part is None:
+                self.learned[key] = None
+            else:
+                u = np.linspace(0.0, 1.0, 101)
+                pos, _, _ = self.controller._predict(arm, part, self.scene.tip_pose(arm), u)
+                self.learned[key] = (pos, float(part.info["duration_s"]))
+                self.controller.planned[arm].append((self.scene.time, label, part.info["frame"], None, pos.copy()))
+        return self.learned[key]
+
+    def _carry(self, sc, arm, needle_pose, nominal, label, others=None, detour=None, **kw):
+        learned = None if others else self._learned_path(label, arm)
+        if learned is not None:
+            pos, duration = learned
+            p_goal, R_goal = self._tool_for(arm, needle_pose)
+            start = sc.commanded_pose(arm)
+            i0 = _nearest(pos, start[0])
+            i1 = _nearest(pos, p_goal, i0)
+            if i1 - i0 + 1 >= self.MIN_SAMPLES:
+                own = sc.op.duration(nominal)
+                t = float(np.clip((i1 - i0) / (pos.shape[0] - 1) * duration, *(f * own for f in self.TIME_RANGE)))
+                path = reanchored_path(pos[i0:i1 + 1], start, (p_goal, geometry.mj_mat2quat(R_goal)))
+                try:
+                    commands = list(sc.follow({arm: path}, t, label))
+                except OracleFailure:  # the learned detour leaves the reach (no target was sent): the task's own move
+                    commands = None
+                if commands is not None:
+                    self.n_learned += 1
+                    yield from commands
+                    return
+        self.n_own += 1
+        yield from super()._carry(sc, arm, needle_pose, nominal, label, others=others, detour=detour, **kw)
+
+
+class SutureController(ObjectController):
+    """The closed-loop replay of a whole-task model on the physical running suture (``lapsim replay``; see the
+    module docstring): the needle's grasps, insertions (puncture, the drive along the arc, the exit), handovers,
+    tail-outs and pulls are the task's confirmed actions, read from the physics; the transports between them
+    follow the learned paths, placed in the object frames read from the scene (the closed loop's
+    :meth:`lapsim.replay.closed_loop.ObjectController._predict`), with the learned timing. ``carries`` counts
+    the transports that followed a learned path and those that fell back to the task's own move.
+    ``stop_after``: end the replay after this subtask (a short run, e.g. the first stitch: subtask 1)."""
+
+    def __init__(self, task, bundle, scene, *, stop_after: int | None = None, **kw):
+        super().__init__(task, bundle, scene, **kw)
+        if stop_after is not None and (not isinstance(stop_after, (int, np.integer)) or stop_after < 0):
+            raise LapsimError(f"SutureController: stop_after must be a subtask index >= 0, got {stop_after!r}")
+        self.stop_after = stop_after
+        self.carries = {"learned": 0, "own": 0}
+
+    def run(self) -> dict:
+        scene = self.scene
+        self.parts: dict[int, dict] = {}
+        for p in self.bundle.parts:
+            self.parts.setdefault(int(p.subtask), {})[p.arm] = p
+        failure: list[str] = []
+        perf = _LearnedPerformance(self, scene, self.task.control_rate)
+        way = _GivingWay(perf)
+        perf.pad_push = way.pad_push
+
+        def play() -> None:
+            try:
+                for cmd in way.run(perf.run()):
+                    if self.stop_after is not None and cmd.label > self.stop_after:
+                        break
+                    self._control_step({arm: np.asarray(q, float) for arm, q in cmd.targets.items()}, None,
+                                       int(cmd.label))
+            except OracleFailure as exc:
+                failure.append(str(exc))
+
+        out = self._run_guarded(play)
+        self.carries = {"learned": perf.n_learned, "own": perf.n_own}
+        if failure and out["reason"] is None:
+            out["completed"], out["reason"] = False, failure[0]
+        return out
