@@ -468,6 +468,10 @@ def add_hmc_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParse
                         help="cap on the states of each recognizer HMM (default: the recognizer's own, 40); "
                              "fewer states fit faster")
     parser.add_argument("--workers", type=int, default=1, help="worker processes")
+    parser.add_argument("--one", type=int, default=None, metavar="K",
+                        help="development: fit on the other demonstrations of the first task's set and perform only "
+                             "the HMC condition of demonstration K (its subject and seed); print its outcome, no "
+                             "table (with --max-states 10 about 20 CPU-s on the running suture)")
     parser.add_argument("--json", default=None, help="also write the results (without traces) to this JSON file")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     return parser
@@ -488,6 +492,8 @@ def run_hmc(args: argparse.Namespace) -> int:
              ([args.suture_set] if "running_suture" in args.tasks else []):
         if not Path(p).is_dir():
             raise LapsimError(f"{p}: no demonstration set there (record one with `lapsim record`)")
+    if args.one is not None:
+        return _run_one(args)
     result = hmc_table({"pin_transfer": args.pin_set, "running_suture": args.suture_set}, protocol=args.protocol,
                        max_runs=args.max_runs, n_new=args.n_new, seed=args.seed, workers=args.workers,
                        delta=args.delta, beta=args.beta, tasks=args.tasks, progress=not args.no_progress,
@@ -496,6 +502,43 @@ def run_hmc(args: argparse.Namespace) -> int:
     if args.json:
         atomic_write_json(args.json, json_ready(result))
     return 0
+
+
+def _run_one(args: argparse.Namespace) -> int:
+    """``--one K``: one HMC performance of held-out demonstration K of the first task's set; 0 on its success."""
+    from lapsim.demos import load_set
+    from lapsim.envs.collaboration import build_collaboration
+
+    task = args.tasks[0]
+    path = args.pin_set if task == "pin_transfer" else args.suture_set
+    ds = load_set(path)
+    ok = [k for k, d in enumerate(ds.demos) if d.success]
+    if args.one not in ok:
+        raise LapsimError(f"--one {args.one}: {path} has no successful demonstration {args.one} (successful: "
+                          f"{', '.join(map(str, ok))})")
+    d = ds.demos[args.one]
+    if "seed" not in d.meta:
+        raise LapsimError(f"{path}: demonstration {args.one} has no operator seed (field meta.seed)")
+    params = None if args.max_states is None else {"max_states": int(args.max_states)}
+    t0 = time.process_time()
+    models = build_collaboration(ds, [k for k in ok if k != args.one], recognizer_params=params)
+    fit_cpu = time.process_time() - t0
+    r = perform_condition(ds.task, str(d.meta.get("subject", "S1")), int(d.meta["seed"]), models, rate=ds.rate,
+                          delta=args.delta, beta=args.beta)
+    print(f"{task}, demonstration {args.one} held out (subject {r['subject']}, seed {r['seed']}), HMC: "
+          f"{'success' if r['success'] else 'failure: ' + str(r['failure'])}; task time {r['time']:.1f} s; "
+          f"fit {fit_cpu:.1f} CPU-s, total {time.process_time() - t0:.1f} CPU-s")
+    for t in r["triggers"]:
+        delay = "before the subtask began" if t["delay"] is None else f"delay {t['delay']:.2f} s"
+        print(f"  trigger of subtask {t['subtask']} at {t['time']:.2f} s ({delay})")
+    missed = [2 * i + 1 for i in range(r["n_pairs"]) if (2 * i + 1) not in {t["subtask"] for t in r["triggers"]}]
+    if missed:
+        print(f"  no trigger for subtask(s) {', '.join(map(str, missed))}")
+    if r["refused"] or r["skipped"]:
+        print(f"  completions put off by the physics: {r['refused']}; pairs found done: {r['skipped']}")
+    for f in r["ik_failures"] + r["takeover_failures"]:
+        print(f"  {f}")
+    return 0 if r["success"] else 1
 
 
 def main(argv: Sequence[str] | None = None) -> int:
