@@ -24,6 +24,14 @@ no missed grasp, and the learned motion's duration as its tempo.
 :class:`SutureTakeover` is the collaboration wrapper's executor
 (:class:`lapsim.envs.collaboration.CollaborationWrapper`, ``executor=``): the robot's takeover of the
 automatable subtasks "Pull thread out (LT), move back to the next suture point (LT)".
+
+:class:`SutureController` replays a whole-task model (``lapsim learn --method gmr|keypoints|average``) on the
+pad, closed loop (``lapsim replay`` picks it for the running suture): the grasps with their retries, the
+insertion along the arc (driven to the puncture, then about the needle's own centre until the exit, backed
+out and redone when it did not come out), the handovers, tail-outs and pulls are the task's own confirmed
+actions; each transport of a tool between them follows that tool's learned path for the subtask, placed in
+the object frames read from the scene, between the learned samples nearest where the tool is and where the
+needle must go, in the learned time between them (kept within 0.5-2x the task's own duration).
 """
 
 from __future__ import annotations
