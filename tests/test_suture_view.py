@@ -98,8 +98,9 @@ def run():
     def step(n=1):
         ev = inner(n)
         for e in ev:
-            if e.kind in ("puncture", "needle_exit") and e.detail is not None and (e.kind, e.detail) not in frames:
-                frames[(e.kind, str(e.detail))] = _frame(scene, renderer)
+            key = (e.kind, str(e.detail))
+            if e.kind in ("puncture", "needle_exit") and e.detail is not None and key not in frames:
+                frames[key] = _frame(scene, renderer)  # the first moment of each
         return ev
 
     scene.step = step
@@ -145,13 +146,16 @@ def test_the_oracle_sews_and_the_needle_spans_40_px(run):
     assert run["success"]
     phases = [k for k in run["frames"] if k != "end"]
     assert len(phases) == 6, phases  # a puncture and an exit per stitch
-    for k, f in run["frames"].items():
+    needle = {run["scene"].model.geom(f"needle/seg{j}").id for j in range(6)}
+    for k in phases:  # (at the end the left tool holds the needle up, out of the frame)
+        f = run["frames"][k]
         assert _span(f["wire"]) >= 40.0, (k, _span(f["wire"]))
-        needle = {run["scene"].model.geom(f"needle/seg{j}").id for j in range(6)}
+        px = f["wire"]
+        assert ((px >= 0) & (px < [W, H])).all(), (k, px)
         seen = (f["seg"][..., 1] == GEOM) & np.isin(f["seg"][..., 0], list(needle))
         # the wire is drawn, not hidden under a tool: at a puncture most of it is above the pad; at an
         # exit most of it is in the pad and the right tool's jaws hold its tail end
-        least = {"puncture": 150, "needle_exit": 15, "end": 0}[k if k == "end" else k[0]]
+        least = {"puncture": 150, "needle_exit": 15}[k[0]]
         assert seen.sum() >= least, (k, int(seen.sum()))
 
 
