@@ -17,6 +17,7 @@ from lapsim.learn.adapters import demoset_arrays
 from lapsim.learn.bakis import bakis_baum_welch, bakis_forward, bakis_init, bakis_viterbi
 from lapsim.learn.base import Estimator, arm, boolean, integer, options, real
 from lapsim.learn.dtw import warping_path
+from lapsim.learn.kp_sites import barycentre_times, dense_sites, transfer_keypoints
 from lapsim.learn.smoothing import csaps_lam, smoothing_spline
 from lapsim.preprocess import interpolate_nans
 
@@ -30,8 +31,10 @@ __all__ = [
 
 MODEL_KIND = "keypoints"
 # what ``lapsim learn`` fits on a user's demonstrations unless told otherwise (docs/learn/defaults.md): the
-# spline's smoothing by cross-validation over the demonstrations; the class default stays the paper's p
-USER_DEFAULTS = {"smoothing_rule": "cv"}
+# spline's smoothing by cross-validation over the demonstrations; the sites on a DTW barycentre's time base,
+# the reference's key points carried to every demonstration by DTW, and every sample a site (on LASA the
+# paper's sparse sites stayed at 0.97-1.01 of the naive mean); the class defaults stay the paper's pipeline
+USER_DEFAULTS = {"smoothing_rule": "cv", "reference": "barycentre", "keypoint_match": "dtw", "sites": "aligned"}
 DEFAULT_RATE = 100.0  # Hz assumed for the smoothing factor when plain arrays come without a rate
 STAGES = (
     "preprocessing",
@@ -111,7 +114,13 @@ class KeypointModel(Estimator):
     ``pca_scope`` ("trajectory": the paper's PCA of every demonstration on its own, Sect. 3, its own mean and
     covariance; "pooled": one PCA of all demonstrations together, a common rotation that leaves k-means and DTW
     as without PCA); ``smoothing_rule`` ("p": lam from ``smoothing``; "cv": lam by cross-validation over the
-    demonstrations, docs/learn/defaults.md; ``smoothing_lam`` wins over both). With "trajectory", ``mean_`` is (M, D) and ``components_`` (M, D, n); the DTW alignment
+    demonstrations, docs/learn/defaults.md; ``smoothing_lam`` wins over both); ``reference`` ("demonstration":
+    the paper's, DTW to the most likely demonstration, its states re-timed to their mean durations; "barycentre":
+    DTW to a barycentre of all, :func:`lapsim.learn.dtw.barycentre`, whose time base is the aligned time);
+    ``keypoint_match`` ("hmm": the paper's, each demonstration's Viterbi state entries; "dtw", with the
+    barycentre only: the reference's key points carried to every demonstration by DTW); ``sites`` ("keypoints":
+    the paper's; "dense": every sample, re-timed piecewise linearly between its key points; "aligned": every
+    sample at its DTW time; both weighted by the key-point sets' coefficients, interpolated). With "trajectory", ``mean_`` is (M, D) and ``components_`` (M, D, n); the DTW alignment
     is computed on the unit-scaled data in the common frame.
 
     Fitted attributes (trailing underscore): ``generalized_trajectory_`` (T_avg, D), ``generalized_time_`` (s if
@@ -140,6 +149,8 @@ class KeypointModel(Estimator):
         "random_state": integer(0, none=True), "standardize": options("pose", "dim", "none"), "end_state": boolean(),
         "max_gap_factor": real(1.0, none=True), "weight_eps": real(0.0, lo_open=True),
         "pca_scope": options("trajectory", "pooled"), "smoothing_rule": options("p", "cv"),
+        "reference": options("demonstration", "barycentre"), "sites": options("keypoints", "dense", "aligned"),
+        "keypoint_match": options("hmm", "dtw"),
     }.items()))
     _fitted_arrays = {name: name for name in _ARRAY_ATTRS}
     _fitted_ragged = {name: name for name in _RAGGED_ATTRS}
@@ -160,7 +171,8 @@ class KeypointModel(Estimator):
                  arm: str | None = None, space: str = "tip", n_threads: int | None = 1,
                  random_state: int | None = 0, standardize: str = "pose", end_state: bool = True,
                  max_gap_factor: float | None = 1.5, weight_eps: float = 1.0, pca_scope: str = "trajectory",
-                 smoothing_rule: str = "p"):
+                 smoothing_rule: str = "p", reference: str = "demonstration",
+                 sites: str = "keypoints", keypoint_match: str = "hmm"):
         self.n_keypoint_clusters = n_keypoint_clusters
         self.n_symbols = n_symbols
         self.pca = pca
@@ -190,6 +202,9 @@ class KeypointModel(Estimator):
         self.weight_eps = weight_eps
         self.pca_scope = pca_scope
         self.smoothing_rule = smoothing_rule
+        self.reference = reference
+        self.sites = sites
+        self.keypoint_match = keypoint_match
 
     # -- checks ------------------------------------------------------------------------------------------
     def _prepare(self, arrays: list[np.ndarray]) -> tuple[list[np.ndarray], list[list[dict]]]:
@@ -252,6 +267,8 @@ class KeypointModel(Estimator):
 
         # 1. preprocessing --------------------------------------------------------------------------------
         t0 = time.perf_counter()
+        if self.keypoint_match == "dtw" and self.reference != "barycentre":
+            raise LapsimError('KeypointModel: keypoint_match="dtw" needs reference="barycentre"')
         X, reports = self._prepare(demos)
         if info["rate"] is None:
             info["rate"] = None if self.rate is None else float(self.rate)
@@ -326,39 +343,45 @@ class KeypointModel(Estimator):
         r = int(np.argmax(loglik / lengths))
         T_avg = int(round(lengths.mean()))
         L_r = int(lengths[r])
-        # DTW of every demonstration to the reference: u[k] = matched reference time of every sample of k,
-        # rho[k] = samples of k matched to every reference sample (fractional, sums to len(k))
-        u_all, rho = [], np.zeros((M, L_r))
-        for k in range(M):
-            if k == r:
-                u, wk = np.arange(L_r, dtype=np.float64), np.ones(L_r)
-            else:
-                w = None
-                if self.dtw_window is not None:
-                    w = max(1, int(np.ceil(self.dtw_window * max(lengths[k], L_r))))
-                path = warping_path(Yd[r], Yd[k], window=w)
-                cnt = np.bincount(path[:, 1], minlength=lengths[k]).astype(np.float64)
-                u = np.bincount(path[:, 1], weights=path[:, 0].astype(float), minlength=lengths[k]) / cnt
-                wk = np.bincount(path[:, 0], weights=1.0 / cnt[path[:, 1]], minlength=L_r)
-            u_all.append(u)
-            rho[k] = wk
-        # the reference's states (its Viterbi segments), each re-timed to its average duration over all
-        # demonstrations: tau_i = mean_k (samples of k matched to the reference's state-i samples)
-        ref_states = paths[r]
-        tau = np.bincount(ref_states, weights=rho.mean(axis=0), minlength=n_states)
-        entry_avg = np.cumsum(np.r_[0.0, tau[:-1]])  # average entry time of every state, samples
-        stretch = (T_avg - 1) / max(tau.sum() - 1, 1e-12)
-        ref_kp = keypoints[r]
-        have = ref_kp >= 0
-        knots_src = np.r_[0.0, ref_kp[have].astype(float), L_r - 1.0]
-        knots_dst = np.r_[0.0, entry_avg[1:][have] * stretch, T_avg - 1.0]
-        knots_src, knots_dst = _monotone_knots(knots_src, knots_dst)
+        if self.reference == "barycentre":  # sites placed on a DTW barycentre's time base (docs/learn/keypoints.md)
+            u_all, tau = barycentre_times(Yd, T_avg, self.dtw_window, paths[r], n_states)
+            knots_src, knots_dst = np.array([0.0, L_r - 1.0]), np.array([0.0, T_avg - 1.0])
+            if self.keypoint_match == "dtw":  # the reference's key points carried to every demonstration by DTW
+                keypoints = transfer_keypoints(u_all, keypoints[r], r)
+        else:
+            # DTW of every demonstration to the reference: u[k] = matched reference time of every sample of k,
+            # rho[k] = samples of k matched to every reference sample (fractional, sums to len(k))
+            u_all, rho = [], np.zeros((M, L_r))
+            for k in range(M):
+                if k == r:
+                    u, wk = np.arange(L_r, dtype=np.float64), np.ones(L_r)
+                else:
+                    w = None
+                    if self.dtw_window is not None:
+                        w = max(1, int(np.ceil(self.dtw_window * max(lengths[k], L_r))))
+                    path = warping_path(Yd[r], Yd[k], window=w)
+                    cnt = np.bincount(path[:, 1], minlength=lengths[k]).astype(np.float64)
+                    u = np.bincount(path[:, 1], weights=path[:, 0].astype(float), minlength=lengths[k]) / cnt
+                    wk = np.bincount(path[:, 0], weights=1.0 / cnt[path[:, 1]], minlength=L_r)
+                u_all.append(u)
+                rho[k] = wk
+            # the reference's states (its Viterbi segments), each re-timed to its average duration over all
+            # demonstrations: tau_i = mean_k (samples of k matched to the reference's state-i samples)
+            ref_states = paths[r]
+            tau = np.bincount(ref_states, weights=rho.mean(axis=0), minlength=n_states)
+            entry_avg = np.cumsum(np.r_[0.0, tau[:-1]])  # average entry time of every state, samples
+            stretch = (T_avg - 1) / max(tau.sum() - 1, 1e-12)
+            ref_kp = keypoints[r]
+            have = ref_kp >= 0
+            knots_src = np.r_[0.0, ref_kp[have].astype(float), L_r - 1.0]
+            knots_dst = np.r_[0.0, entry_avg[1:][have] * stretch, T_avg - 1.0]
+            knots_src, knots_dst = _monotone_knots(knots_src, knots_dst)
         n_sets = n_states + 1
         times = np.full((M, n_sets), np.nan)
         values = np.full((M, n_sets, D), np.nan)
         tmaps = []  # aligned time of every sample of every demonstration
         for k in range(M):
-            tmap = np.interp(u_all[k], knots_src, knots_dst)
+            tmap = u_all[k] if self.reference == "barycentre" else np.interp(u_all[k], knots_src, knots_dst)
             tmaps.append(tmap)
             idx = np.r_[0, keypoints[k], lengths[k] - 1]
             ok = idx >= 0
@@ -387,13 +410,17 @@ class KeypointModel(Estimator):
             lam = csaps_lam(self.smoothing)
         else:  # p given for t in seconds: int f''(t_s)^2 dt_s = rate^3 int f''(t_n)^2 dt_n (t_n = samples)
             lam = csaps_lam(self.smoothing) * smoothing_rate**3
-        fill_t, fill_v, _, fill_k = self._fill_gaps(times, values, tmaps, X)
-        fill_w = np.full(fill_t.size, float(np.median(wts[used])))
-        pts_w = np.r_[np.broadcast_to(wts, times.shape)[present], fill_w]
-        pts_t = np.r_[times[present], fill_t]
-        pts_v = np.concatenate([values[present], fill_v], axis=0)
-        if self.smoothing_rule == "cv" and self.smoothing_lam is None:
+        if self.sites != "keypoints":  # every sample of every demonstration (docs/learn/keypoints.md)
+            pts_t, pts_v, pts_w, pts_k = dense_sites(times, keypoints, X, wts, T_avg,
+                                                      tmaps if self.sites == "aligned" else None)
+        else:
+            fill_t, fill_v, _, fill_k = self._fill_gaps(times, values, tmaps, X)
+            fill_w = np.full(fill_t.size, float(np.median(wts[used])))
+            pts_w = np.r_[np.broadcast_to(wts, times.shape)[present], fill_w]
+            pts_t = np.r_[times[present], fill_t]
+            pts_v = np.concatenate([values[present], fill_v], axis=0)
             pts_k = np.r_[np.broadcast_to(np.arange(M)[:, None], times.shape)[present], fill_k]
+        if self.smoothing_rule == "cv" and self.smoothing_lam is None:
             lam = _cv_lam(pts_t, pts_v / scale, pts_w, pts_k, T_avg)
         gen = smoothing_spline(pts_t, pts_v, pts_w, lam, np.arange(T_avg, dtype=np.float64))
         timings["weighting_interpolation"] = time.perf_counter() - t0
