@@ -176,13 +176,17 @@ class SutureProxy:
         self.holes = [_id(model, S, h) for h in spec.thread.holes]
         self.stages = [_id(model, T, t) for t in spec.thread.stages]
         self.upto = [_id(model, T, t) for t in spec.thread.upto]
+        self._path_holes = [np.array(self.holes[:k], int) for k in range(len(self.holes) + 1)]
         self.anchor_eq = _id(model, E, spec.thread.anchor_weld)
         self.swage_eq = _id(model, E, spec.thread.swage_weld)
         self.end_bead = _id(model, B, spec.thread.end_bead)
         self.start_bead = _id(model, B, spec.thread.start_bead)
         self.gap_qadr = [tuple(int(model.jnt_qposadr[_id(model, mujoco.mjtObj.mjOBJ_JOINT, j)]) for j in pair)
                          for pair in pad.gap_joints]
+        self._gap_a = np.array([a for a, _ in self.gap_qadr], int)
+        self._gap_b = np.array([b for _, b in self.gap_qadr], int)
         self.half = np.array(pad.tile_half)
+        self._half = tuple(float(v) for v in pad.tile_half)
         # the needle's free joint turns about its own z (circle) axis through its last dof (free joints'
         # angular velocities are in the body frame): the tissue's friction along the arc acts there
         self.turn_dof = int(model.jnt_dofadr[model.body_jntadr[self.needle]]) + 5
@@ -206,7 +210,7 @@ class SutureProxy:
         self.stage = 0
         self._prev_tip_z: dict[int, float] = {}
         self._collide = True
-        self._friction_on = True
+        self._friction_stage = -1  # the stage whose path the hole frictions were last zeroed for
         self._set_stage(model, 0)
 
     def _set_stage(self, model, k: int) -> None:
@@ -223,13 +227,23 @@ class SutureProxy:
         self._collide = on
 
     # ----------------------------------------------------------------- geometry
-    def _local(self, data, body: int, p: np.ndarray) -> np.ndarray:
-        """World point ``p`` in ``body``'s frame (written out: 3x3 numpy products cost more here)."""
+    def _local(self, data, body: int, p) -> tuple[float, float, float]:
+        """World point ``p`` in ``body``'s frame, as a tuple (written out in plain floats: the proxy runs
+        after every physics step, and 3x3 numpy products cost more here than the arithmetic)."""
         r = data.xmat[body].tolist()  # row-major
         x0, x1, x2 = data.xpos[body].tolist()
         d0, d1, d2 = float(p[0]) - x0, float(p[1]) - x1, float(p[2]) - x2
-        return np.array([r[0] * d0 + r[3] * d1 + r[6] * d2, r[1] * d0 + r[4] * d1 + r[7] * d2,
-                         r[2] * d0 + r[5] * d1 + r[8] * d2])
+        return (r[0] * d0 + r[3] * d1 + r[6] * d2, r[1] * d0 + r[4] * d1 + r[7] * d2,
+                r[2] * d0 + r[5] * d1 + r[8] * d2)
+
+    @staticmethod
+    def _world(data, body: int, q) -> tuple[float, float, float]:
+        """Point ``q`` of ``body``'s frame in the world (the inverse of :meth:`_local`)."""
+        r = data.xmat[body].tolist()
+        x0, x1, x2 = data.xpos[body].tolist()
+        q0, q1, q2 = float(q[0]), float(q[1]), float(q[2])
+        return (x0 + r[0] * q0 + r[1] * q1 + r[2] * q2, x1 + r[3] * q0 + r[4] * q1 + r[5] * q2,
+                x2 + r[6] * q0 + r[7] * q1 + r[8] * q2)
 
     def _needle_angle(self, data, p: np.ndarray) -> float:
         """Angle of world point ``p`` about the needle's axis, in (arc/2 - pi, arc/2 + pi]: in [0, arc]
@@ -244,7 +258,7 @@ class SutureProxy:
         the tip: the hole. The tip's own point is a wire radius and a contact depth above it when the
         puncture force is reached (about 0.3 mm with the tiles' stiff contacts)."""
         R = data.xmat[tile].reshape(3, 3).T @ data.xmat[self.needle].reshape(3, 3)
-        c = self._local(data, tile, data.xpos[self.needle])
+        c = np.array(self._local(data, tile, data.xpos[self.needle]))
         r, arc = self.spec.needle_radius, self.spec.needle_arc
         ax, ay = R[2, 0], R[2, 1]  # z(phi) = c_z + r (ax cos phi + ay sin phi)
         amp = math.hypot(ax, ay)
@@ -255,8 +269,9 @@ class SutureProxy:
         p = c + r * (R[:, 0] * math.cos(phi) + R[:, 1] * math.sin(phi))
         return np.array([p[0], p[1], 0.0])
 
-    def _inside(self, q: np.ndarray, tol: float = 0.0) -> bool:
-        return abs(q[0]) < self.half[0] + tol and abs(q[1]) < self.half[1] + tol and -2 * self.half[2] < q[2] < 0.0
+    def _inside(self, q, tol: float = 0.0) -> bool:
+        h0, h1, h2 = self._half
+        return abs(q[0]) < h0 + tol and abs(q[1]) < h1 + tol and -2 * h2 < q[2] < 0.0
 
     def _arc_points(self, data, n: int = 9) -> np.ndarray:
         r, arc = self.spec.needle_radius, self.spec.needle_arc
@@ -416,7 +431,7 @@ class SutureProxy:
             if st.state not in ("open",) or not self._collide:
                 continue
             q = self._local(data, tile, tip)
-            if not (abs(q[0]) < self.half[0] and abs(q[1]) < self.half[1] and q[2] < 0.002):
+            if not (abs(q[0]) < self._half[0] and abs(q[1]) < self._half[1] and q[2] < 0.002):
                 continue
             force = 0.0
             g = self.tile_geom[tile]
@@ -467,23 +482,21 @@ class SutureProxy:
             self._hinge_on(model, data, 2 * i + 1)  # the tip is in the exit half: both halves hold it
         if st.exit is None:
             prev = self._prev_tip_z.get(xt)
-            if prev is not None and prev < 0.0 <= qx[2] and abs(qx[0]) < self.half[0] and abs(qx[1]) < self.half[1]:
+            if prev is not None and prev < 0.0 <= qx[2] and abs(qx[0]) < self._half[0] and abs(qx[1]) < self._half[1]:
                 ex = np.array([qx[0], qx[1], 0.0])
                 model.site_pos[self.holes[2 * i + 1]] = ex
                 st.exit = ex
                 st.exit_error = float(np.linalg.norm((ex - self._marks[2 * i + 1])[:2]))
                 ev.append(Event(t, "needle_exit", "", str(i)))
             self._prev_tip_z[xt] = float(qx[2]) if self._inside(qx, 0.0005) or qx[2] < 0 else 1.0
-        entry_w = data.xpos[self.entry_tiles[i]] + data.xmat[self.entry_tiles[i]].reshape(3, 3) @ st.entry
-        phi_e = self._needle_angle(data, entry_w)
-        if phi_e > self.spec.needle_arc + WITHDRAW_MARGIN / self.spec.needle_radius and st.exit is None:
+        if st.exit is None and self._needle_angle(data, self._world(data, self.entry_tiles[i], st.entry)) > \
+                self.spec.needle_arc + WITHDRAW_MARGIN / self.spec.needle_radius:
             st.state, st.entry, st.entry_error = "open", None, None
             self._release(model, data)
             ev.append(Event(t, "needle_withdrawn", "", str(i)))
             return
         if st.exit is not None:
-            exit_w = data.xpos[xt] + data.xmat[xt].reshape(3, 3) @ st.exit
-            if self._needle_angle(data, exit_w) < 0.0:  # the tail has passed the exit: the needle is out
+            if self._needle_angle(data, self._world(data, xt, st.exit)) < 0.0:  # the tail has passed the exit: the needle is out
                 st.state = "done"
                 self._release(model, data)
                 if self.stage == 2 * i:
@@ -493,38 +506,45 @@ class SutureProxy:
 
     def _hole_friction(self, model, data, tension: float) -> None:
         """Set each hole's friction from the thread's turn there and its tension (module docstring of
-        :mod:`lapsim.sim.suture`); holes off the active path get none."""
-        if not self.upto or self.stage == 0:
-            if self.upto and self._friction_on:
-                model.tendon_frictionloss[self.upto] = 0.0
-                self._friction_on = False
+        :mod:`lapsim.sim.suture`); holes off the active path get none (zeroed when the path changes)."""
+        if not self.upto:
             return
-        self._friction_on = True
-        model.tendon_frictionloss[self.upto] = 0.0
-        grip, mu = self.spec.hole_grip, self.spec.hole_friction
-        sx, sy = data.site_xpos, data.xpos
-        pts = [sy[self.start_bead], *(sx[h] for h in self.holes[:self.stage]), sy[self.end_bead]]
-        pts = [(float(p[0]), float(p[1]), float(p[2])) for p in pts]
+        k = self.stage
         fl = model.tendon_frictionloss
-        for j in range(self.stage):
+        if k != self._friction_stage:
+            fl[self.upto] = 0.0
+            self._friction_stage = k
+        if k == 0:
+            return
+        grip, mu = self.spec.hole_grip, self.spec.hole_friction
+        pts = data.site_xpos[self._path_holes[k]].tolist()  # one copy of the k holes' positions
+        pts.insert(0, data.xpos[self.start_bead].tolist())
+        pts.append(data.xpos[self.end_bead].tolist())
+        upto = self.upto
+        for j in range(k):
             (a0, a1, a2), (h0, h1, h2), (c0, c1, c2) = pts[j], pts[j + 1], pts[j + 2]
             u0, u1, u2, w0, w1, w2 = h0 - a0, h1 - a1, h2 - a2, c0 - h0, c1 - h1, c2 - h2
             nn = math.sqrt((u0 * u0 + u1 * u1 + u2 * u2) * (w0 * w0 + w1 * w1 + w2 * w2))
             theta = math.acos(max(-1.0, min(1.0, (u0 * w0 + u1 * w1 + u2 * w2) / nn))) if nn > 1e-18 else 0.0
-            fl[self.upto[j]] = grip + mu * theta * tension
+            fl[upto[j]] = grip + mu * theta * tension
 
     def _thread(self, model, data) -> None:
-        tension = self.tension(data) if self.stage and data.nl else 0.0  # once per step
+        k = self.stage
+        if k == 0:
+            if self._friction_stage != 0:
+                self._hole_friction(model, data, 0.0)
+            return
+        tension = self.tension(data) if data.nl else 0.0  # once per step
         self._hole_friction(model, data, tension)
-        if self.stage and self.stage % 2 == 0:
-            i = self.stage // 2 - 1
-            self.stitches[i].peak_tension = max(self.stitches[i].peak_tension, tension)
+        if k % 2 == 0:
+            i = k // 2 - 1
+            st = self.stitches[i]
+            st.peak_tension = max(st.peak_tension, tension)
             q = data.qpos
-            for j in range(i + 1):
-                st = self.stitches[j]
-                qa, qb = self.gap_qadr[j]
-                st.peak_closure = max(st.peak_closure, float(q[qa] - q[qb]))
-        if data.eq_active[self.swage_eq] or self.stage == 0:
+            closure = (q[self._gap_a[:i + 1]] - q[self._gap_b[:i + 1]]).tolist()
+            for st, c in zip(self.stitches, closure):
+                st.peak_closure = max(st.peak_closure, c)
+        if data.eq_active[self.swage_eq]:
             return
         # a free end leaves the last hole of its path once it has gone past it toward the previous point
         last = self.holes[self.stage - 1]
