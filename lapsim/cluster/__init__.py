@@ -34,7 +34,7 @@ from typing import Any, Callable, Iterable, Iterator
 from lapsim.errors import LapsimError
 
 __all__ = ["CONNECT_TIMEOUT_S", "INSTALL_HINT", "MAX_RETRIES", "RayEngine", "check_cluster", "engine_in_use",
-           "open_cluster", "task_place", "use_engine"]
+           "map_jobs", "open_cluster", "task_place", "use_engine"]
 
 INSTALL_HINT = "pip install 'lapsim[ray]'"
 CONNECT_TIMEOUT_S = 5.0  # the TCP check of a ray:// address, and Ray Client's first connection timeout
@@ -104,6 +104,14 @@ def use_engine(engine: "RayEngine"):
         yield engine
     finally:
         _ENGINE.reset(token)
+
+
+def map_jobs(fn: Callable, jobs: Iterable[Any]) -> Iterator[Any]:
+    """``fn(job)`` for every job, results in job order: lazily in this process, or as Ray tasks when called
+    inside a :func:`use_engine` block (a command run with ``--cluster``). ``fn`` must be a module-level
+    function; the results are the same either way."""
+    engine = engine_in_use()
+    return iter(engine.imap(fn, jobs)) if engine is not None else map(fn, jobs)
 
 
 def task_place(hold_s: float = 0.0) -> dict:

@@ -38,7 +38,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         _add_cluster(experiments.choices[name])
 
 
-CLUSTER_EXPERIMENTS = ("hmc-table", "assess")
+CLUSTER_EXPERIMENTS = ("hmc-table", "assess", "gmm-table", "keypoints")
 
 
 def _add_cluster(p: argparse.ArgumentParser) -> None:

@@ -32,6 +32,7 @@ import numpy as np
 
 from lapsim.commands.reproduce._common import (joint_bounds, _fmt, _fmt_paired, _load, _mean_sd, _prepare_out, _progress,
                                                 _write_json, shipped_set)
+from lapsim.cluster import map_jobs
 from lapsim.errors import LapsimError
 from lapsim.io import atomic_write_bytes
 
@@ -173,6 +174,11 @@ def _fold_fits(X, L, T, names, units, train, held, seed, pca_scale, equal_k: boo
         return out
 
 
+def _fold_job(job: tuple) -> dict:
+    """:func:`_fold_fits` of one (fold, arm) job tuple: the unit of work that ``--cluster`` sends to Ray."""
+    return _fold_fits(*job)
+
+
 def gmm_comparisons(per_fold: list[dict], arms, pairs: dict, key: str) -> dict:
     """Each comparison of ``pairs`` ({name: (a, b)}) per arm, paired over the folds on score ``key``."""
     from lapsim.learn.metrics import paired_comparison
@@ -233,12 +239,15 @@ def gmm_table(sets: Sequence[tuple[str, str | Path]], *, folds: int = 5, seed: i
                   + (", leave-one-out" if F == M else "") + f", PCA on the {pca_scale} data)", progress)
         per_fold = []
         methods = GMM_METHODS + (GMM_EQK_METHODS[2:] if equal_k else ())
+        # every (fold, arm) fit is one job: run here one after the other, or as Ray tasks (--cluster), in order
+        fits = map_jobs(_fold_job, [(*arm_data[arm], np.setdiff1d(np.arange(M), held), held, seed + f, pca_scale,
+                                      equal_k, cols[arm]) for f, held in enumerate(fold_idx) for arm in arms])
         for f, held in enumerate(fold_idx):
             train = np.setdiff1d(np.arange(M), held)
             entry: dict[str, Any] = {"train": [int(i) for i in train], "held_out": [int(i) for i in held], "arms": {}}
             for arm in arms:
                 X, L, T, names, units = arm_data[arm]
-                res = _fold_fits(X, L, T, names, units, train, held, seed + f, pca_scale, equal_k, cols[arm])
+                res = next(fits)
                 for m in methods:
                     model = res[m].pop("model", None)
                     if figures_dir is not None and f == 0 and m == "adaptive" and model is not None:

@@ -20,6 +20,7 @@ import numpy as np
 
 from lapsim.commands.reproduce._common import (_fmt, _fmt_paired, _load, _mean_sd, _prepare_out, _progress,
                                                 _write_json, shipped_set)
+from lapsim.cluster import map_jobs
 from lapsim.errors import LapsimError
 from lapsim.io import atomic_write_bytes
 
@@ -61,7 +62,6 @@ def keypoints_table(sets: Sequence[tuple[str, str | Path, int | None]], *, repea
     (positions mm and angles deg, linear time scaling)."""
     from lapsim.commands.learn import keypoint_display
     from lapsim.learn.adapters import demoset_arrays
-    from lapsim.learn.keypoints import KeypointModel
     from lapsim.learn.kp_metrics import cumulative_rmse
 
     if isinstance(repeats, bool) or int(repeats) < 1:
@@ -83,20 +83,18 @@ def keypoints_table(sets: Sequence[tuple[str, str | Path, int | None]], *, repea
         arrays_all, units = data.arrays, data.units
         runs = []
         _progress(f"keypoints: {label} ({ds.task}, {n_use} of {M} demonstrations, arm {a}, {repeats} runs)", progress)
-        for r in range(int(repeats)):
-            idx = np.arange(M) if n_use == M else np.sort(rng.choice(M, n_use, replace=False))
+        # each run's subset drawn first (the draws in the order the runs had them), then every run's fits as one
+        # job: one after the other here, or as Ray tasks (--cluster), results in run order
+        subsets = [np.arange(M) if n_use == M else np.sort(rng.choice(M, n_use, replace=False))
+                   for _ in range(int(repeats))]
+        fitted = map_jobs(_variant_fits, [([arrays_all[i] for i in idx], ds.rate, seed + r)
+                                          for r, idx in enumerate(subsets)])
+        for r, idx in enumerate(subsets):
             X = [arrays_all[i] for i in idx]
             run = {"demos": [int(i) for i in idx]}
-            gens = {}
-            for key, kw in VARIANTS:
-                try:
-                    model = KeypointModel(rate=ds.rate, random_state=seed + r, **kw).fit(X)
-                except LapsimError as exc:
-                    run[key] = {"error": str(exc)}
-                    continue
-                gens[key] = np.asarray(model.generalized_trajectory_)
-                run[key] = {"timings_s": {s: float(model.timings_[s]) for s in KP_STAGES},
-                            "total_s": float(model.timings_["total"]), "n_states": int(model.n_states_)}
+            fits = next(fitted)
+            gens = {key: fits[key].pop("generalized") for key, _ in VARIANTS if "generalized" in fits[key]}
+            run.update(fits)
             if len(gens) < len(VARIANTS):
                 run["error"] = "; ".join(f"{k}: {run[k]['error']}" for k, _ in VARIANTS if "error" in run[k])
                 runs.append(run)
@@ -164,6 +162,26 @@ def keypoints_table(sets: Sequence[tuple[str, str | Path, int | None]], *, repea
     result["wall_s"] = time.perf_counter() - t_all
     result["verdict"] = _kp_verdict(result)
     return result
+
+
+def _variant_fits(job: tuple) -> dict:
+    """One run's fits, every variant of :data:`VARIANTS` on the demonstrations ``X`` (job ``(X, rate, seed)``):
+    per variant its timings, states and generalized trajectory, or its error message; the unit of work that
+    ``--cluster`` sends to Ray."""
+    from lapsim.learn.keypoints import KeypointModel
+
+    X, rate, random_state = job
+    out: dict[str, dict] = {}
+    for key, kw in VARIANTS:
+        try:
+            model = KeypointModel(rate=rate, random_state=random_state, **kw).fit(X)
+        except LapsimError as exc:
+            out[key] = {"error": str(exc)}
+            continue
+        out[key] = {"timings_s": {s: float(model.timings_[s]) for s in KP_STAGES},
+                    "total_s": float(model.timings_["total"]), "n_states": int(model.n_states_),
+                    "generalized": np.asarray(model.generalized_trajectory_)}
+    return out
 
 
 def _unit_groups(space: str, units) -> dict[str, list[int]]:
