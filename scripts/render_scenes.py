@@ -38,7 +38,9 @@ def render_task(task_name: str, out: Path, width: int, height: int, camera: str)
 
     def save(tag: str) -> None:
         path = out / f"{task_name}_{tag}.png"
-        Image.fromarray(scene.render(cam, width, height)).save(path, optimize=True)
+        tmp = path.with_name(f".{path.name}.tmp")
+        Image.fromarray(scene.render(cam, width, height)).save(tmp, format="PNG", optimize=True)
+        os.replace(tmp, path)  # a reader never sees half a picture
         written.append(path)
 
     def oracle(scene_, operator):

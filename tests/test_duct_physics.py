@@ -327,7 +327,9 @@ def test_a_clip_closed_across_the_artery_is_reported_and_stays_on_the_artery():
     p = artery.points(rig.d)
     to_axis = min(np.linalg.norm(np.cross(rig.d.xpos[clip] - p[i], p[i + 1] - p[i])) / np.linalg.norm(p[i + 1] - p[i])
                   for i in range(len(p) - 1))
-    assert to_axis < 5e-4  # on the artery, not carried off by the applier
+    # on the artery (its centre inside the 0.9 mm vessel: welded where it closed, 6 mm from the nearest of
+    # the 13 mm links' vertices, so a bend of the link moves it off the chord), not carried off
+    assert to_axis < 0.0009
     assert rig.kinds() == ["clip_error"] and rig.warnings() == 0
     scene = SimpleNamespace(events=rig.events)  # the task reads its errors from the events alone
     assert clip_errors(scene) == [rig.events[0].detail]
@@ -366,8 +368,8 @@ def test_a_clip_closed_off_the_duct_is_reported_only_when_errors_are_tracked(art
 
 
 def test_the_gallbladder_wall_is_a_rounded_face_standing_out_toward_the_instruments():
-    """At rest the wall's middle vertex stands WALL_BULGE out of the plane of its four corners, on the side
-    of the instruments' trocars; its border stays in that plane; ``wall_bulge=0`` gives the flat sheet."""
+    """At rest the wall's interior vertices stand out of the plane of its four corners, on the side of the
+    instruments' trocars, by WALL_BULGE times the dome's profile (sin x sin over the grid); its border stays in that plane; ``wall_bulge=0`` gives the flat sheet."""
     from lapsim.sim.scenes.laptrainer_tasks import WALL_BULGE
 
     def grid(**kw):
@@ -384,8 +386,13 @@ def test_the_gallbladder_wall_is_a_rounded_face_standing_out_toward_the_instrume
         assert abs((c[3] - c[0]) @ n) < 1e-9  # the corners span a plane
         border = np.concatenate([P[0], P[-1], P[:, 0], P[:, -1]])
         assert np.abs((border - c[0]) @ n).max() < 1e-9
-        mid = P[P.shape[0] // 2, P.shape[1] // 2]
-        assert (mid - c[0]) @ n == pytest.approx(bulge, abs=1e-9)
+        # interior vertex (i, j) of an nu x nv grid stands bulge sin(pi i / (nu-1)) sin(pi j / (nv-1)) out
+        nv, nu = P.shape[:2]
+        for j in range(1, nv - 1):
+            for i in range(1, nu - 1):
+                expect = bulge * np.sin(np.pi * i / (nu - 1)) * np.sin(np.pi * j / (nv - 1))
+                assert (P[j, i] - c[0]) @ n == pytest.approx(expect, abs=1e-9)
+        assert max((p - c[0]) @ n for p in P.reshape(-1, 3)) >= 0.7 * bulge - 1e-12
     with pytest.raises(LapsimError, match="bulge"):
         build_clip_deployment(wall_bulge=0.5)
 
@@ -403,19 +410,18 @@ def _wall_rest_grid(with_data: bool = False, **kw):
 
 
 def test_the_gallbladder_wall_has_a_rounded_border():
-    """The default wall's border vertices lie on one ellipse (its semi-axes read off the four mid-edge
-    vertices, in the border's plane), its corners at the ellipse's 45 degree points; the rectangular
+    """The default wall's border vertices lie on one ellipse (the one inscribed in the rectangular
+    outline's grid, read off its four corners), its corners at the ellipse's 45 degree points; the rectangular
     outline puts the corners at |x/a| = |y/b| = 1, off that ellipse."""
+    # the ellipse inscribed in the rectangle outline's grid: centre, axes and semi-axes off its corners
+    R = _wall_rest_grid(wall_outline="rectangle", wall_bulge=0.0)
+    centre = 0.25 * (R[0, 0] + R[0, -1] + R[-1, 0] + R[-1, -1])
+    ex, ey = R[0, -1] - R[0, 0], R[-1, 0] - R[0, 0]
+    a, b = 0.5 * np.linalg.norm(ex), 0.5 * np.linalg.norm(ey)
+    ex, ey = ex / (2 * a), ey / (2 * b)
+    assert abs(ex @ ey) < 1e-9 and a > 0.01 and b > 0.01
     for outline, corner_coord in (("ellipse", 1.0 / np.sqrt(2.0)), ("rectangle", 1.0)):
         P = _wall_rest_grid(wall_outline=outline)
-        nv, nu = P.shape[:2]
-        left, right = P[nv // 2, 0], P[nv // 2, -1]
-        bottom, top = P[0, nu // 2], P[-1, nu // 2]
-        centre = 0.25 * (left + right + bottom + top)
-        ex, ey = right - centre, top - centre
-        a, b = np.linalg.norm(ex), np.linalg.norm(ey)
-        ex, ey = ex / a, ey / b
-        assert abs(ex @ ey) < 1e-9  # the mid-edge vertices span the two axes
         border = np.concatenate([P[0], P[-1], P[:, 0], P[:, -1]])
         x, y = (border - centre) @ ex / a, (border - centre) @ ey / b
         if outline == "ellipse":
@@ -463,3 +469,83 @@ def test_a_pressed_wall_point_gives_way_then_springs_back():
     assert back < 5e-4
     _, dent = press(wall_foundation=0.0)
     assert dent > 2e-3
+
+
+def _skin_vertices(m: mujoco.MjModel, d: mujoco.MjData, scn: mujoco.MjvScene) -> np.ndarray:
+    """The drawn gallbladder's surface as MuJoCo computes it for drawing (mjv_updateScene), (n, 3)."""
+    mujoco.mjv_updateScene(m, d, mujoco.MjvOption(), None, mujoco.MjvCamera(), int(mujoco.mjtCatBit.mjCAT_ALL), scn)
+    k = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SKIN, "gallbladder_visual")
+    adr, n = int(scn.skinvertadr[k]), int(scn.skinvertnum[k])
+    return np.array(scn.skinvert[3 * adr:3 * (adr + n)], dtype=float).reshape(n, 3)
+
+
+def test_the_drawn_gallbladder_dents_where_the_wall_is_pressed_and_springs_back():
+    """The organ the endoscope shows is skinned on the physical wall: pressed by 0.3 N on its grasp vertex,
+    the drawn surface next to that vertex sinks with it (at least 60 % of the vertex's own dent), its far
+    side does not move, and let go it is back within 0.5 mm; at rest it is the ellipsoid it was built as."""
+    from lapsim.sim.scenes.laptrainer_tasks import SKIN_REACH
+
+    rig = Rig(build_clip_deployment())
+    m, d = rig.m, rig.d
+    scn = mujoco.MjvScene(m, 2000)
+    skin = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SKIN, "gallbladder_visual")
+    bind = np.array(m.skin_vert[3 * m.skin_vertadr[skin]:3 * (m.skin_vertadr[skin] + m.skin_vertnum[skin])],
+                    dtype=float).reshape(-1, 3)
+    mujoco.mj_kinematics(m, d)
+    np.testing.assert_allclose(_skin_vertices(m, d, scn), bind, atol=1e-6)
+    h = rig.ss.tissue["membrane"]
+    body = m.body(rig.ss.tissue["hold_body"]).id
+    free = np.array([m.body(b).id for b in h.free_vertex_bodies])
+    rig.run(1.0)
+    rest_vertex, rest_skin = d.xpos[body].copy(), _skin_vertices(m, d, scn)
+    near = int(np.argmin(np.linalg.norm(rest_skin - rest_vertex, axis=1)))
+    far = np.flatnonzero(np.linalg.norm(rest_skin[:, None] - d.xpos[free][None], axis=2).min(axis=1) > SKIN_REACH + 0.004)
+    assert far.size > rest_skin.shape[0] // 3
+    corner = d.xpos[[m.body(h.vertex_bodies[k]).id for k in (0, h.shape[0] - 1, (h.shape[1] - 1) * h.shape[0])]]
+    n = np.cross(corner[1] - corner[0], corner[2] - corner[0])
+    n /= np.linalg.norm(n)
+    if n @ (d.site_xpos[m.site("left/rcm").id] - corner[0]) < 0:
+        n = -n
+    d.xfrc_applied[body, :3] = -0.3 * n
+    rig.run(1.0)
+    dent = (rest_vertex - d.xpos[body]) @ n
+    pressed = _skin_vertices(m, d, scn)
+    assert dent > 3e-3
+    assert (rest_skin[near] - pressed[near]) @ n > 0.6 * dent
+    assert np.abs(pressed[far] - rest_skin[far]).max() < 1e-4
+    d.xfrc_applied[body, :3] = 0.0
+    rig.run(2.0)
+    assert np.linalg.norm(_skin_vertices(m, d, scn) - rest_skin, axis=1).max() < 5e-4
+    assert rig.warnings() == 0
+
+
+def test_tissue_divisions_drawn_gallbladder_bends_at_the_neck_when_the_duct_is_pulled():
+    """Tissue division's drawn organ is skinned on the sprung gallbladder and the duct's first vertex: with
+    that vertex pulled 0.3 N sideways, the drawn neck point moves with the vertex (more than
+    half its displacement relative to the gallbladder body) while the fundus end moves with the body only;
+    at rest the skin is the ellipsoid it was built as."""
+    rig = Rig(build_tissue_division())
+    m, d = rig.m, rig.d
+    scn = mujoco.MjvScene(m, 2000)
+    skin = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SKIN, "gallbladder_visual")
+    bind = np.array(m.skin_vert[3 * m.skin_vertadr[skin]:3 * (m.skin_vertadr[skin] + m.skin_vertnum[skin])],
+                    dtype=float).reshape(-1, 3)
+    mujoco.mj_kinematics(m, d)
+    np.testing.assert_allclose(_skin_vertices(m, d, scn), bind, atol=1e-6)
+    gb = m.body("gallbladder").id
+    first = m.body(rig.ss.tissue["duct"].vertex_bodies[0]).id
+    neck = d.site_xpos[m.site(rig.ss.tissue["duct"].anchor_sites[0]).id].copy()
+    rig.run(1.0)
+    v0, g0, s0 = d.xpos[first].copy(), d.xpos[gb].copy(), _skin_vertices(m, d, scn)
+    tip = int(np.argmin(np.linalg.norm(bind - neck, axis=1)))
+    fundus = int(np.argmax(np.linalg.norm(bind - neck, axis=1)))
+    along = (v0 - neck) / np.linalg.norm(v0 - neck)
+    pull = np.cross(along, [0.0, 0.0, 1.0])  # sideways: the link keeps its length, the neck bends
+    d.xfrc_applied[first, :3] = 0.3 * pull / np.linalg.norm(pull)
+    rig.run(1.0)
+    s1 = _skin_vertices(m, d, scn)
+    rel = (d.xpos[first] - v0) - (d.xpos[gb] - g0)  # the vertex's motion relative to the organ
+    assert np.linalg.norm(rel) > 1e-3
+    assert (s1[tip] - s0[tip] - (d.xpos[gb] - g0)) @ rel > 0.5 * rel @ rel
+    np.testing.assert_allclose(s1[fundus] - s0[fundus], d.xpos[gb] - g0, atol=1e-6)
+    assert rig.warnings() == 0

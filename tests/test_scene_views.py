@@ -19,7 +19,8 @@ from lapsim.sim import load_scene  # noqa: E402
 
 SCENES = ("laptrainer_tissue_division", "laptrainer_clip_deployment")
 W, H = 160, 120
-GEOM, TENDON, FLEX = (int(mujoco.mjtObj.mjOBJ_GEOM), int(mujoco.mjtObj.mjOBJ_TENDON), int(mujoco.mjtObj.mjOBJ_FLEX))
+GEOM, TENDON, FLEX, SKIN = (int(mujoco.mjtObj.mjOBJ_GEOM), int(mujoco.mjtObj.mjOBJ_TENDON), int(mujoco.mjtObj.mjOBJ_FLEX),
+                             int(mujoco.mjtObj.mjOBJ_SKIN))
 
 
 def _segment(renderer: mujoco.Renderer, data: mujoco.MjData, camera: str) -> np.ndarray:
@@ -39,12 +40,10 @@ def _duct(model: mujoco.MjModel, duct) -> set[tuple[int, int]]:
 
 
 def _gallbladder(model: mujoco.MjModel, tissue: dict) -> set[tuple[int, int]]:
-    out = {(GEOM, model.geom("gallbladder_visual").id)}
-    if "membrane" in tissue:
-        out.add((FLEX, mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_FLEX, tissue["membrane"].name)))
-    else:
-        out.add((GEOM, model.geom("gallbladder").id))
-    return out
+    drawn = (SKIN, mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SKIN, "gallbladder_visual"))
+    if "membrane" in tissue:  # the wall and the drawn organ skinned on it
+        return {(FLEX, mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_FLEX, tissue["membrane"].name)), drawn}
+    return {drawn, (GEOM, model.geom("gallbladder").id)}
 
 
 @pytest.mark.parametrize("name", SCENES)
@@ -110,7 +109,10 @@ def test_the_da_vinci_floor_is_a_drape_not_a_checkerboard(name):
 def test_drawn_organs_are_visual_only(name):
     m = load_scene(name).model
     body = m.body("anatomy_visual")
-    geoms = [g for g in range(m.ngeom) if m.geom_bodyid[g] == body.id] + [m.geom("gallbladder_visual").id]
+    geoms = [g for g in range(m.ngeom) if m.geom_bodyid[g] == body.id]
+    # the drawn gallbladder is a skin (no mass, no contact by construction) with the organ's material
+    skin = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SKIN, "gallbladder_visual")
+    assert skin >= 0 and m.skin_matid[skin] == m.material("gallbladder").id
     assert body.id == m.nbody - 1  # added last: the physical bodies keep their ids
     assert len(geoms) >= 3
     for g in geoms:
@@ -174,7 +176,7 @@ def test_scene_hash_follows_the_physics_not_the_looks():
         spec.material("liver").rgba = [0.1, 0.9, 0.1, 1.0]
         spec.camera("endoscope").fovy = 50.0
         spec.light("endoscope_light").diffuse = [1.0, 0.0, 0.0]
-        spec.geom("gallbladder_visual").size = [0.02, 0.02, 0.05]
+        spec.skins[0].inflate = 0.001
         spec.body("anatomy_visual").add_geom(type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[0.01, 0, 0], contype=0,
                                              conaffinity=0, mass=0.0)
         spec.geom("duct_base").rgba = [1.0, 0.0, 0.0, 1.0]

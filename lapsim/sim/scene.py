@@ -56,8 +56,8 @@ def load_mjcf(path: str | Path) -> mujoco.MjModel:
 
 def physics_hash(spec: mujoco.MjSpec) -> str:
     """A hash (16 hex digits) of what a scene simulates: its MJCF without what only changes its looks
-    (materials, textures, colours, cameras, lights, the visual settings, and the geoms that neither collide
-    nor carry mass), so a scene that is only drawn differently keeps its hash and its recordings' bytes."""
+    (materials, textures, colours, cameras, lights, skins, the visual settings, and the geoms that neither
+    collide nor carry mass), so a scene that is only drawn differently keeps its hash and its recordings' bytes."""
     s = spec.copy()
     for g in list(s.geoms):
         if g.contype == 0 and g.conaffinity == 0 and g.mass == 0:
@@ -66,7 +66,7 @@ def physics_hash(spec: mujoco.MjSpec) -> str:
         e.rgba, e.material = [0.5, 0.5, 0.5, 1.0], ""
     for e in s.flexes:
         e.texcoord = []
-    for kind in (s.cameras, s.lights, s.materials, s.textures):
+    for kind in (s.cameras, s.lights, s.materials, s.textures, s.skins):
         for e in list(kind):
             s.delete(e)
     s.visual = mujoco.MjSpec().visual

@@ -19,8 +19,8 @@ Options of both builders:
   ``seed`` the anatomy and duct end points are moved by independent uniform offsets in
   ``[-jitter, jitter]`` per coordinate (``jitter`` defaults to 5 mm when a seed is given; ``jitter``
   without a seed uses seed 0), so replays can be tested on perturbed scenes.
-- ``n_vertices``: free vertices of the duct (default 14 in tissue division, 4 mm apart; 10 in clip
-  deployment, :data:`CLIP_DUCT_VERTICES`).
+- ``n_vertices``: free vertices of the duct (default 14 in tissue division, 4 mm apart; 8 in clip
+  deployment, :data:`CLIP_DUCT_VERTICES`, 6 mm apart).
 - ``duct_bending``: the duct's flexural rigidity EI (N m^2; default
   :data:`lapsim.sim.tissue.DUCT_BENDING`, the documented value; None for a duct that bends freely), see
   :func:`lapsim.sim.tissue.add_duct`.
@@ -35,7 +35,9 @@ fraction left at a closed clip, default :data:`lapsim.sim.proxies.CLIP_SQUEEZE`,
 and a clip closed on it or on nothing is a ``clip_error`` event, see :func:`lapsim.sim.proxies.add_clip`;
 False draws it only). ``wall_bulge`` (clip deployment, m, default :data:`WALL_BULGE`, 0 for a flat sheet):
 the grasped gallbladder wall's rest shape is a rounded face whose middle stands that far out toward the
-instruments (:func:`lapsim.sim.tissue.add_membrane`'s ``bulge``).
+instruments (:func:`lapsim.sim.tissue.add_membrane`'s ``bulge``). The drawn gallbladder of the clip scene is
+a skin on the wall's vertices (``gallbladder_visual``): it dents where a tool presses the wall and follows
+where the grasper pulls it, at no physics cost.
 
 ``SceneSpec.tissue`` holds: ``duct`` (:class:`~lapsim.sim.tissue.DuctHandles`, end ``a`` at the
 gallbladder), ``membrane`` (clip scene: :class:`~lapsim.sim.tissue.MembraneHandles`), ``gallbladder`` and
@@ -86,16 +88,20 @@ CYSTIC_ARTERY_RADIUS = 0.0009
 #: the physical cystic artery's mass (kg): a 45 mm vessel of 1.8 mm diameter filled with blood is
 #: 0.11 g; 1 g keeps its 8 vertices' inertia (with armature) well-conditioned against the 2 ms step
 _ARTERY_MASS = 0.001
-#: free vertices of the physical cystic artery (9 mm links over its 45 mm)
-ARTERY_VERTICES = 4
-#: free vertices of the clip scene's duct (3.4-4 mm links): fewer than tissue division's 14 for speed;
-#: the clip sits on a vertex within half a link (2 mm) of where it closes
-CLIP_DUCT_VERTICES = 10
+#: free vertices of the physical cystic artery (11 mm links over its 45 mm; 4 vertices cost 4 % more time)
+ARTERY_VERTICES = 3
+#: free vertices of the clip scene's duct (6 mm links over its 54 mm): fewer than tissue division's 14 for speed (10
+#: vertices cost 7 % more time); the clip sits on a vertex within half a link (3 mm) of where it closes
+CLIP_DUCT_VERTICES = 8
+#: the grasped gallbladder wall's vertex grid (13 mm apart over its 40 mm): with its top and left edges
+#: pinned, 9 of its 16 vertices move (a 5 x 5 grid moved 16: 21 dofs and 21 edge rows more, 20 % slower)
+WALL_SHAPE = (4, 4)
 #: the grasped gallbladder wall's border: rounded (``tissue.add_membrane``'s ``outline``)
 WALL_OUTLINE = "ellipse"
 #: the spring (N/m per vertex and axis) that holds each free wall vertex to its rest place: the bile-filled
-#: organ under its wall; a pressed point springs back (``tissue.add_membrane``'s ``foundation``)
-WALL_FOUNDATION = 20.0
+#: organ under its wall; a pressed point springs back (``tissue.add_membrane``'s ``foundation``). On the
+#: 4 x 4 wall 35-50 N/m bring a dome pushed through by 0.3 N back (30 N/m leaves it inverted; tested)
+WALL_FOUNDATION = 45.0
 _ARTERY_RGBA = (0.75, 0.14, 0.11, 1.0)
 #: common bile duct radius (7 mm diameter)
 CBD_RADIUS = 0.0035
@@ -227,11 +233,163 @@ def _add_gallbladder(spec: mujoco.MjSpec, centre: np.ndarray, axis: np.ndarray) 
     body.inertia = [4e-6, 4e-6, 4e-6]
     _anatomy_geom(body, name="gallbladder", type=mujoco.mjtGeom.mjGEOM_ELLIPSOID, size=[0.016, 0.016, 0.028],
                   quat=list(quat), rgba=[1, 1, 1, 1], material="gallbladder")
-    # the drawn organ: same neck end, longer toward the fundus (pear-like with the colliding neck part)
-    semi = GALLBLADDER_VISUAL_SEMI_AXES
-    _look(body, name="gallbladder_visual", type=mujoco.mjtGeom.mjGEOM_ELLIPSOID, size=list(semi),
-          pos=list((0.028 - semi[2]) * axis), quat=list(quat), material="gallbladder")
     return "gallbladder", centre + 0.026 * axis
+
+
+#: how far (m) from the gallbladder's neck the drawn organ follows the duct's first vertex (tissue division)
+NECK_REACH = 0.015
+
+
+def _add_neck_skin(spec: mujoco.MjSpec, centre: np.ndarray, axis: np.ndarray, duct: tissue.DuctHandles) -> None:
+    """Tissue division's drawn gallbladder (80 x 40 mm, the colliding 56 x 32 mm ellipsoid inside it, same
+    neck end): a skin on the sprung gallbladder body and the duct's first vertex. Its surface within
+    :data:`NECK_REACH` of the neck follows that vertex (weight falling linearly to 0 at that distance), the
+    rest the body: the neck draws out when the grasper pulls the duct and the organ follows as a whole."""
+    axis = axis / np.linalg.norm(axis)
+    quat = np.zeros(4)
+    mujoco.mju_quatZ2Vec(quat, axis)
+    semi = GALLBLADDER_VISUAL_SEMI_AXES
+    verts, faces, uv = _ellipsoid_mesh(centre + (0.028 - semi[2]) * axis, geometry.mj_quat2mat(quat), semi)
+    neck = centre + 0.028 * axis
+    w_neck = np.clip(1.0 - np.linalg.norm(verts - neck, axis=1) / NECK_REACH, 0.0, 1.0)
+    first = duct.vertex_bodies[0]
+    skin = spec.add_skin()
+    skin.name, skin.material, skin.rgba, skin.group = "gallbladder_visual", "gallbladder", [1.0, 1.0, 1.0, 1.0], 1
+    skin.vert = [float(x) for x in verts.reshape(-1)]
+    skin.face = [int(f) for f in faces]
+    skin.texcoord = [float(x) for x in uv]
+    near = np.flatnonzero(w_neck > 0.0)
+    rest = np.flatnonzero(w_neck < 1.0)
+    skin.bodyname = ["gallbladder", first]
+    skin.bindpos = [*map(float, tissue.body_world_pose(spec, "gallbladder")[0]),
+                    *map(float, tissue.body_world_pose(spec, first)[0])]
+    skin.bindquat = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0]
+    skin.vertid = [[int(i) for i in rest], [int(i) for i in near]]
+    skin.vertweight = [[float(1.0 - w_neck[i]) for i in rest], [float(w_neck[i]) for i in near]]
+
+
+#: the drawn gallbladder's surface mesh: rings from fundus to neck and points per ring
+SKIN_RINGS, SKIN_SEGMENTS = 18, 28
+#: how far (m) from the grasped wall's rest surface its motion reaches into the drawn organ's surface (a
+#: surface point follows the wall fully where it touches it, less linearly with distance, not at all beyond)
+SKIN_REACH = 0.01
+
+
+def _ellipsoid_mesh(centre: np.ndarray, rot: np.ndarray, semi) -> tuple[np.ndarray, list[int], list[float]]:
+    """Vertices (world), triangles and texture coordinates of an ellipsoid's surface: ``SKIN_RINGS``
+    rings of ``SKIN_SEGMENTS`` points between the two poles on its local z axis."""
+    verts, uv = [np.array([0.0, 0.0, semi[2]])], [(0.5, 0.0)]
+    for r in range(1, SKIN_RINGS):
+        theta = np.pi * r / SKIN_RINGS
+        for k in range(SKIN_SEGMENTS):
+            phi = 2.0 * np.pi * k / SKIN_SEGMENTS
+            verts.append(np.array([semi[0] * np.sin(theta) * np.cos(phi), semi[1] * np.sin(theta) * np.sin(phi),
+                                   semi[2] * np.cos(theta)]))
+            uv.append((k / SKIN_SEGMENTS, r / SKIN_RINGS))
+    verts.append(np.array([0.0, 0.0, -semi[2]]))
+    uv.append((0.5, 1.0))
+    last = len(verts) - 1
+    faces = []
+
+    def ring(r: int, k: int) -> int:
+        return 1 + (r - 1) * SKIN_SEGMENTS + k % SKIN_SEGMENTS
+
+    for k in range(SKIN_SEGMENTS):
+        faces += [0, ring(1, k), ring(1, k + 1)]
+        faces += [last, ring(SKIN_RINGS - 1, k + 1), ring(SKIN_RINGS - 1, k)]
+        for r in range(1, SKIN_RINGS - 1):
+            a, b, c, d = ring(r, k), ring(r, k + 1), ring(r + 1, k), ring(r + 1, k + 1)
+            faces += [a, c, d, a, d, b]
+    world = centre + np.asarray(verts) @ rot.T
+    return world, faces, [c for p in uv for c in p]
+
+
+def _closest_on_triangle(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Barycentric coordinates (n, 3) of the points of triangle abc nearest the points ``p`` (n, 3)."""
+    ab, ac = b - a, c - a
+    gram = np.array([[ab @ ab, ab @ ac], [ab @ ac, ac @ ac]])
+    st = np.linalg.solve(gram, np.stack([(p - a) @ ab, (p - a) @ ac]))
+    bary = np.column_stack([1.0 - st[0] - st[1], st[0], st[1]])
+    inside = (bary >= 0.0).all(axis=1)
+    best = np.where(inside[:, None], bary, np.nan)
+    best_d = np.where(inside, np.linalg.norm(p - bary @ np.array([a, b, c]), axis=1), np.inf)
+    for i, j in ((0, 1), (1, 2), (0, 2)):  # outside: the nearest point of the nearest edge
+        q0, q1 = (a, b, c)[i], (a, b, c)[j]
+        t = np.clip((p - q0) @ (q1 - q0) / ((q1 - q0) @ (q1 - q0)), 0.0, 1.0)
+        dist = np.linalg.norm(p - (q0 + t[:, None] * (q1 - q0)), axis=1)
+        better = ~inside & (dist < best_d)
+        edge = np.zeros((p.shape[0], 3))
+        edge[:, i], edge[:, j] = 1.0 - t, t
+        best[better], best_d[better] = edge[better], dist[better]
+    return best
+
+
+def _wall_weights(verts: np.ndarray, places: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """(n verts, n wall vertices) skin weights: each surface point takes the barycentric weights of the
+    nearest point of the wall's rest triangles, scaled by ``1 - distance / SKIN_REACH`` (0 beyond)."""
+    nu, nv = shape
+    w = np.zeros((verts.shape[0], places.shape[0]))
+    best = np.full(verts.shape[0], np.inf)
+    for j in range(nv - 1):
+        for i in range(nu - 1):
+            a, b, c, d = j * nu + i, j * nu + i + 1, (j + 1) * nu + i, (j + 1) * nu + i + 1
+            for tri in ((a, b, d), (a, d, c)):
+                bary = _closest_on_triangle(verts, *places[list(tri)])
+                dist = np.linalg.norm(verts - bary @ places[list(tri)], axis=1)
+                nearer = dist < best
+                best[nearer] = dist[nearer]
+                w[nearer] = 0.0
+                for k, vertex in enumerate(tri):
+                    w[nearer, vertex] = bary[nearer, k]
+    return w * np.clip(1.0 - best / SKIN_REACH, 0.0, 1.0)[:, None]
+
+
+def _add_gallbladder_skin(spec: mujoco.MjSpec, rest_body: str, centre: np.ndarray, quat: np.ndarray, semi,
+                          membrane: tissue.MembraneHandles) -> None:
+    """The drawn gallbladder: an ellipsoid surface skinned on the grasped wall's vertices, so that it dents
+    where a tool presses the wall and follows where the grasper pulls it. Each surface point follows the
+    nearest point of the wall's rest surface (that triangle's vertices, by barycentric weights), fully where
+    it touches the wall, less with distance and not at all beyond :data:`SKIN_REACH`; the static
+    ``rest_body`` carries the rest: pinned wall vertices and the organ's far side stay put.
+    A look only (MuJoCo computes skins when it draws): no mass, no contact, no physics cost."""
+    rot = geometry.mj_quat2mat(np.asarray(quat, dtype=float))
+    verts, faces, uv = _ellipsoid_mesh(np.asarray(centre, dtype=float), rot, semi)
+    bones = list(membrane.vertex_bodies)
+    rest_places = np.array([tissue.body_world_pose(spec, b)[0] for b in bones])
+    w = _wall_weights(verts, rest_places, membrane.shape)
+    free = set(membrane.free_vertex_bodies)
+    skin = spec.add_skin()
+    skin.name = "gallbladder_visual"
+    skin.material = "gallbladder"
+    skin.rgba = [1.0, 1.0, 1.0, 1.0]
+    skin.group = 1
+    skin.vert = [float(x) for x in verts.reshape(-1)]
+    skin.face = [int(f) for f in faces]
+    skin.texcoord = [float(x) for x in uv]
+    names, pos, quats, vertid, vertweight = [], [], [], [], []
+    moving = np.zeros(len(verts))
+    for k, b in enumerate(bones):
+        rows = np.flatnonzero(w[:, k] > 0.0)
+        if b not in free or rows.size == 0:
+            continue
+        names.append(b)
+        pos += [float(x) for x in rest_places[k]]
+        quats += [1.0, 0.0, 0.0, 0.0]
+        vertid.append([int(i) for i in rows])
+        vertweight.append([float(x) for x in w[rows, k]])
+        moving[rows] += w[rows, k]
+    rest = np.flatnonzero(moving < 1.0 - 1e-12)
+    rest_pos = tissue.body_world_pose(spec, rest_body)[0]
+    names.append(rest_body)
+    pos += [float(x) for x in rest_pos]
+    quats += [1.0, 0.0, 0.0, 0.0]
+    vertid.append([int(i) for i in rest])
+    vertweight.append([float(1.0 - moving[i]) for i in rest])
+    skin.bodyname = names
+    skin.bindpos = pos
+    skin.bindquat = quats
+    skin.vertid = vertid
+    skin.vertweight = vertweight
 
 
 def _preload_springs(spec: mujoco.MjSpec, duct: tissue.DuctHandles, mass: float) -> None:
@@ -293,6 +451,7 @@ def build_tissue_division(seed: int | None = None, jitter: float | None = None, 
                            anchor_a=gallbladder, anchor_b=base, n_vertices=n_vertices, mass=_DUCT_MASS,
                            rgba=_DUCT_RGBA, bending=duct_bending)
     _preload_springs(spec, duct, _DUCT_MASS)
+    _add_neck_skin(spec, gb_centre, rot @ np.array([1.0, -0.45, -0.35]), duct)
     targets = duct.vertex_bodies + (gallbladder,)
     grasp = proxies.add_grasp(spec, "left", targets)
     cut = proxies.add_cut(spec, "right", duct, retraction=stump_retraction)
@@ -317,7 +476,7 @@ def build_tissue_division(seed: int | None = None, jitter: float | None = None, 
 
 def build_clip_deployment(seed: int | None = None, jitter: float | None = None,
                           n_vertices: int = None,
-                          membrane_shape: tuple[int, int] = (5, 5), n_clips: int = 1,
+                          membrane_shape: tuple[int, int] = WALL_SHAPE, n_clips: int = 1,
                           clip_zone: tuple[float, float] = (0.35, 0.65),
                           duct_bending: float | None = tissue.DUCT_BENDING,
                           clip_squeeze: float | None = proxies.CLIP_SQUEEZE, artery: bool = True,
@@ -398,8 +557,7 @@ def build_clip_deployment(seed: int | None = None, jitter: float | None = None,
     face /= np.linalg.norm(face)
     wall_centre = corner + 0.5 * width * u_axis + 0.5 * height * v_axis
     gb_centre = wall_centre + face * (wall_bulge - semi[0] - 0.001) - gb_axis * 0.004
-    _look(looks, name="gallbladder_visual", type=mujoco.mjtGeom.mjGEOM_ELLIPSOID, size=list(semi),
-          pos=list(gb_centre), quat=list(quat), material="gallbladder")
+    _add_gallbladder_skin(spec, looks.name, gb_centre, quat, semi, membrane)
     # the edge of the liver's right lobe above
     _look(looks, name="liver_edge", type=mujoco.mjtGeom.mjGEOM_ELLIPSOID, size=[0.075, 0.035, 0.012],
           pos=list(liver_pos + rot @ np.array([0.0, 0.03, 0.006])), quat=_about_x(rot, -0.3), material="liver")
