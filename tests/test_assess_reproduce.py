@@ -118,3 +118,20 @@ def test_spearman_gain_bootstrap():
     assert g["diff"] == pytest.approx(spearman(s, r) - spearman(t, r))
     assert g["ci95"][1] < 0 and g["p_not_better"] == 0.0 and g["n_runs"] == 30
     assert spearman_gain(scores, times, levels, n_boot=300) == g
+
+
+def test_the_verdict_when_both_separate_the_levels_fully():
+    """Scores and times that each put every novice above every intermediate above every expert (the suture at
+    n = 10): their Spearman correlations are equal in every resample, and the table says no difference can
+    show, rather than that time ranks at least as well."""
+    from lapsim.commands.reproduce.assess import format_results, level_figures, spearman_gain
+    levels = ["novice", "intermediate", "expert"]
+    scores = {lv: [30.0 - 10 * k + 0.1 * i for i in range(5)] for k, lv in enumerate(levels)}
+    times = {lv: [130.0 - 25 * k - 0.3 * i for i in range(5)] for k, lv in enumerate(levels)}  # other order within
+    g = spearman_gain(scores, times, levels, n_boot=200)
+    assert g["diff"] == 0.0 and g["ci95"] == [0.0, 0.0]
+    s, t = level_figures(scores, levels), level_figures(times, levels)
+    res = {"task": "running_suture", "score": s, "time": t, "failures": {}, "gain": g, "meets_target": True,
+           "time_meets_target": True}
+    text = format_results([res], levels, "expert")
+    assert "no difference can show" in text and "time alone ranks skill at least as well" not in text

@@ -208,6 +208,8 @@ def format_results(results: list[dict], levels: Sequence[str], reference_subject
             lo, hi = g["ci95"]
             verdict = ("the score ranks skill better than time alone" if hi < 0 else
                        "not shown to rank skill better than time alone" if lo < 0 else
+                       "both order the levels alike in every resample (each separates them fully: no "
+                       "difference can show)" if lo == hi == 0 else
                        "time alone ranks skill at least as well")
             lines.append(f"{'':<16} Spearman(score) - Spearman(time) = {g['diff']:+.2f} (95 % paired bootstrap "
                          f"over the {g['n_runs']} runs: {lo:+.2f} to {hi:+.2f}): {verdict}")
