@@ -129,12 +129,16 @@ def test_own_em_equals_sklearn():
     w0 = np.array([0.3, 0.3, 0.4])
     mu0 = np.array([[0.5, 0.5], [2.5, 0.5], [0.5, 3.0]])
     S0 = np.tile(np.eye(2), (3, 1, 1))
-    ours = _FullGMM(w0, mu0, S0, reg_covar=1e-6, max_iter=500, tol=1e-10).fit(X)
     sk = GaussianMixture(3, covariance_type="full", weights_init=w0, means_init=mu0,
                          precisions_init=np.linalg.inv(S0), reg_covar=1e-6, max_iter=500, tol=1e-10).fit(X)
-    np.testing.assert_allclose(ours.weights_, sk.weights_, atol=1e-6)
-    np.testing.assert_allclose(ours.means_, sk.means_, atol=1e-6)
-    np.testing.assert_allclose(ours.covariances_, sk.covariances_, atol=1e-6)
+    # double-precision responsibilities: the same fixed point; single (the default, 3x faster exp): within
+    # the rounding of float32 responsibilities (1e-7 relative), carried over 500 iterations
+    for single, atol in ((False, 1e-6), (True, 1e-5)):
+        ours = _FullGMM(w0, mu0, S0, reg_covar=1e-6, max_iter=500, tol=1e-10, single=single).fit(X)
+        np.testing.assert_allclose(ours.weights_, sk.weights_, atol=atol)
+        np.testing.assert_allclose(ours.means_, sk.means_, atol=atol)
+        np.testing.assert_allclose(ours.covariances_, sk.covariances_, atol=atol)
+        assert abs(ours.lower_bound_ - sk.lower_bound_) < atol
 
 
 def test_pipeline_with_sklearn_em_matches_own_em():

@@ -128,26 +128,33 @@ class _FullGMM:
     about 3x faster on trajectory-sized data. Tested equal to scikit-learn's result.
     """
 
-    def __init__(self, weights, means, covariances, reg_covar=1e-6, max_iter=100, tol=1e-3):
+    def __init__(self, weights, means, covariances, reg_covar=1e-6, max_iter=100, tol=1e-3, single=True):
         self.weights_ = np.asarray(weights, dtype=np.float64).copy()
         self.means_ = np.asarray(means, dtype=np.float64).copy()
         self.covariances_ = np.asarray(covariances, dtype=np.float64).copy()
         self.reg_covar = float(reg_covar)
         self.max_iter = int(max_iter)
         self.tol = float(tol)
+        self.single = bool(single)  # responsibilities in single precision (see _e_step)
 
-    # Both steps are matrix products over the N x p(p+1)/2 table of x x' (computed once per data set): the
-    # Mahalanobis terms are x'Px - 2 mu'Px + mu'P mu and the scatter matrices are R (x x') / n_k - mu mu'.
-    # The data are centred first (EM is shift-equivariant) to keep these sums well conditioned.
+    # Both steps are one matrix product each over the feature table F = [x x' (upper triangle), x, 1]
+    # (N x (p(p+1)/2 + p + 1), computed once per data set): the log-densities are F @ W' with W built from
+    # the precisions (-x'Px/2 + mu'Px - mu'P mu/2 + constants), and R' F holds every component's n_k, first
+    # and second moments. The data are centred first (EM is shift-equivariant) to keep these sums well
+    # conditioned.
     def _prepare(self, X):
         X = np.asarray(X, dtype=np.float64)
         c = X - self._offset
-        p = c.shape[1]
+        n, p = c.shape
         self._iu = np.triu_indices(p)
-        xx = c[:, self._iu[0]] * c[:, self._iu[1]]  # upper triangle of x x' (N, p (p + 1) / 2)
-        return c, xx
+        q = self._iu[0].size
+        F = np.empty((n, q + p + 1))
+        np.multiply(c[:, self._iu[0]], c[:, self._iu[1]], out=F[:, :q])  # upper triangle of x x'
+        F[:, q:q + p] = c
+        F[:, -1] = 1.0
+        return c, F
 
-    def _log_prob(self, c, xx):
+    def _log_prob(self, c, F):
         K, p = self.means_.shape
         mu = self.means_ - self._offset
         try:
@@ -160,31 +167,33 @@ class _FullGMM:
         logdet = 2.0 * np.sum(np.log(np.diagonal(Lc, axis1=1, axis2=2)), axis=1)
         Pm = np.einsum("kij,kj->ki", P, mu)  # (K, p)
         i, j = self._iu
-        Pu = P[:, i, j] * np.where(i == j, 1.0, 2.0)[None, :]  # x'Px from the upper triangle
-        lp = xx @ Pu.T  # (N, K): x'Px
-        lp -= 2.0 * (c @ Pm.T)
-        lp += np.einsum("ki,ki->k", mu, Pm)[None, :]
-        np.maximum(lp, 0.0, out=lp)  # Mahalanobis distances (>= 0 up to rounding)
-        lp *= -0.5
-        lp += (np.log(np.maximum(self.weights_, 1e-300)) - 0.5 * (p * math.log(2.0 * math.pi) + logdet))[None, :]
-        return lp  # log(pi_k N(x; mu_k, Sigma_k)), (N, K)
+        W = np.empty((K, F.shape[1]))
+        W[:, :i.size] = P[:, i, j] * np.where(i == j, -0.5, -1.0)[None, :]  # -x'Px / 2 from the upper triangle
+        W[:, i.size:i.size + p] = Pm
+        W[:, -1] = (np.log(np.maximum(self.weights_, 1e-300)) - 0.5 * np.einsum("ki,ki->k", mu, Pm)
+                    - 0.5 * (p * math.log(2.0 * math.pi) + logdet))
+        return F @ W.T  # log(pi_k N(x; mu_k, Sigma_k)), (N, K)
 
-    def _e_step(self, c, xx):
-        lp = self._log_prob(c, xx)
+    def _e_step(self, c, F):
+        lp = self._log_prob(c, F)
         mx = lp.max(axis=1, keepdims=True)
-        lp -= mx
-        np.exp(lp, out=lp)
-        s = lp.sum(axis=1, keepdims=True)
-        lp /= s
-        return float(np.mean(mx + np.log(s))), lp  # mean log-likelihood, responsibilities (N, K)
+        # the responsibilities in single precision (relative error 1e-7): exp is 3x faster there, and the
+        # sums that need double precision (the log-likelihood, the moments in the M-step) stay double
+        R = np.empty(lp.shape, dtype=np.float32 if self.single else np.float64)
+        np.subtract(lp, mx, out=R, casting="same_kind")
+        np.exp(R, out=R)
+        s = R.sum(axis=1, keepdims=True, dtype=np.float64)
+        R /= s.astype(R.dtype)
+        return float(np.mean(mx + np.log(s))), R  # mean log-likelihood, responsibilities (N, K)
 
-    def _m_step(self, c, xx, R):
+    def _m_step(self, c, F, R):
         K, p = self.means_.shape
-        nk = R.sum(axis=0) + 10.0 * np.finfo(float).eps
-        self.weights_ = nk / nk.sum()
-        mu = (R.T @ c) / nk[:, None]
         i, j = self._iu
-        su = (R.T @ xx) / nk[:, None]
+        S = R.T.astype(np.float64) @ F  # (K, q + p + 1): sums of x x', x and 1 per component
+        nk = S[:, -1] + 10.0 * np.finfo(float).eps
+        self.weights_ = nk / nk.sum()
+        mu = S[:, i.size:i.size + p] / nk[:, None]
+        su = S[:, :i.size] / nk[:, None]
         second = np.empty((K, p, p))
         second[:, i, j] = su
         second[:, j, i] = su
@@ -220,7 +229,7 @@ class _FullGMM:
     def predict_proba(self, X):
         if not hasattr(self, "_offset"):
             self._offset = np.asarray(X, dtype=np.float64).mean(axis=0)
-        return self._e_step(*self._prepare(X))[1]
+        return self._e_step(*self._prepare(X))[1].astype(np.float64)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -336,17 +345,23 @@ class GMRModel(Estimator):
                 return self
             # reference="auto" (select_k="dtw"): both references, the one of the lower held-out DTW-RMSE; the
             # longest demonstration (the paper's) where a set is too small for any K of the grid
+            # (the K grid of both; the final EM only for the one kept, at its K)
             fits = {}
-            for ref in ("longest", "average"):
-                self.reference = ref
-                try:
+            try:
+                for ref in ("longest", "average"):
+                    self.reference, self._select_only = ref, True
                     self._fit(demos, labels, rate, times, names=names, units=units)
-                finally:
-                    self.reference = "auto"
-                fits[ref] = (min(self.k_scores_.values()) if self.k_scores_ else math.inf, dict(self.__dict__))
-            best = "average" if fits["average"][0] < fits["longest"][0] else "longest"
-            self.__dict__.update(fits[best][1])
-            self.reference, self.reference_used_ = "auto", best
+                    scores = dict(self.k_scores_)
+                    fits[ref] = (min(scores.values()) if scores else math.inf, scores)
+                best = "average" if fits["average"][0] < fits["longest"][0] else "longest"
+                scores = fits[best][1]
+                self.reference, self._select_only = best, False
+                self._forced_k = min(scores, key=scores.get) if scores else None
+                self._fit(demos, labels, rate, times, names=names, units=units)
+                self.k_scores_ = scores
+            finally:
+                self.reference, self._select_only, self._forced_k = "auto", False, None
+            self.reference_used_ = best
             return self
 
     def fit_demoset(self, demoset, *, arm: str | int | None = None, space: str = "joint") -> "GMRModel":
@@ -450,6 +465,8 @@ class GMRModel(Estimator):
             ctx = {"X": X, "t": t_ref, "mean": m, "A": A, "scale": pscale}
             picked = (_select.select_bic(self, data, h0, M) if self.select_k == "bic" else
                       _select.select_heldout(self, data, h0, M, ctx))  # None: too few samples for any K (primitives decide)
+        if getattr(self, "_select_only", False):
+            return self  # reference="auto": the K scores of this reference (k_scores_) are all fit() needs
         if picked is not None:
             labels_pts, n_modes, bws, gm = picked
             timings["primitives"] = _time.perf_counter() - t4
@@ -545,7 +562,7 @@ class GMRModel(Estimator):
             bws = np.full(x_s.shape[0], h0)
         return np.asarray(labels, dtype=np.int64), n_modes, bws
 
-    def _kmeans_em(self, data: np.ndarray, K: int, tol: float | None = None):
+    def _kmeans_em(self, data: np.ndarray, K: int, tol: float | None = None, max_iter: int | None = None):
         """k-means on [t, latent] (t scaled to the latent spread), then EM from its clusters: (labels, mixture)."""
         from sklearn.cluster import KMeans
 
@@ -563,7 +580,7 @@ class GMRModel(Estimator):
             d2 = ((z[small][:, None, :] - km.cluster_centers_[big][None, :, :]) ** 2).sum(axis=2)
             lab[small] = big[np.argmin(d2, axis=1)]
         lab = np.unique(lab, return_inverse=True)[1]
-        return np.asarray(lab, dtype=np.int64), self._em(data, lab, tol=tol)
+        return np.asarray(lab, dtype=np.int64), self._em(data, lab, tol=tol, max_iter=max_iter)
 
     def _k_grid(self, n: int, p: int) -> np.ndarray:
         grid = np.unique(np.round(np.geomspace(2, int(self.k_max), 10)).astype(int))
@@ -586,27 +603,29 @@ class GMRModel(Estimator):
         _, inv = np.unique(labels, return_inverse=True)
         return inv.astype(np.int64)
 
-    def _em(self, data: np.ndarray, labels: np.ndarray, tol: float | None = None):
+    def _em(self, data: np.ndarray, labels: np.ndarray, tol: float | None = None, max_iter: int | None = None):
         K = int(labels.max()) + 1
         n, p = data.shape
         weights = np.bincount(labels, minlength=K) / n
-        means = np.array([data[labels == k].mean(axis=0) for k in range(K)])
+        means = np.empty((K, p))
         covs = np.empty((K, p, p))
-        for k in range(K):
-            c = np.cov(data[labels == k].T).reshape(p, p) + self.reg_covar * np.eye(p)
-            # keep the initial covariance well conditioned: floor each variance at 1e-6 of the overall one
-            covs[k] = c + np.diag(1e-6 * data.var(axis=0))
+        # keep the initial covariance well conditioned: floor each variance at 1e-6 of the overall one
+        floor = self.reg_covar * np.eye(p) + np.diag(1e-6 * data.var(axis=0))
+        for k, rows in enumerate(np.split(np.argsort(labels, kind="stable"), np.cumsum(np.bincount(labels, minlength=K))[:-1])):
+            x = data[rows]
+            means[k] = x.mean(axis=0)
+            covs[k] = np.cov(x.T).reshape(p, p) + floor
         order = np.argsort(means[:, 0], kind="stable")  # components in time order
         if self.em == "sklearn":
             from sklearn.mixture import GaussianMixture
 
             gm = GaussianMixture(n_components=K, covariance_type="full", weights_init=weights[order],
                                  means_init=means[order], precisions_init=np.linalg.inv(covs[order]),
-                                 reg_covar=self.reg_covar, max_iter=self.max_iter, tol=self.tol if tol is None else tol,
+                                 reg_covar=self.reg_covar, max_iter=self.max_iter if max_iter is None else max_iter, tol=self.tol if tol is None else tol,
                                  random_state=self.random_state)
         else:
             gm = _FullGMM(weights[order], means[order], covs[order],
-                          reg_covar=self.reg_covar, max_iter=self.max_iter, tol=self.tol if tol is None else tol)
+                          reg_covar=self.reg_covar, max_iter=self.max_iter if max_iter is None else max_iter, tol=self.tol if tol is None else tol)
         try:
             gm.fit(data)
         except ValueError as exc:

@@ -20,7 +20,13 @@ import numpy as np
 
 from lapsim.errors import LapsimError
 
-__all__ = ["select_bic", "select_heldout"]
+__all__ = ["select_bic", "select_heldout", "SELECT_EM_ITER"]
+
+# EM iterations of every fold fit of the held-out rules: they rank K, the chosen K is then refitted to
+# convergence. From its k-means start EM moves the GMR mean little; on the shipped tissue division and
+# LASA WShape/Zshape, 5 iterations chose the K and reached the score of running EM to convergence, at
+# 0.65-0.9 of the CPU time
+SELECT_EM_ITER = 5
 
 
 def select_heldout(model, data: np.ndarray, h0: float, M: int, context: dict | None = None):
@@ -45,12 +51,17 @@ def select_heldout(model, data: np.ndarray, h0: float, M: int, context: dict | N
     if rule == "dtw" and context is None:
         raise LapsimError("GMR: select_k='dtw' needs the original demonstrations")
     scores: dict[int, tuple[float, float]] = {}
+    forced = getattr(model, "_forced_k", None)  # reference="auto": K already chosen on this reference
+    if forced is not None:
+        lab, gm = model._kmeans_em(data, int(forced))
+        return lab, int(forced), np.full(n, h0), gm
     for K in model._k_grid(int(np.sum((sub_demo % F) != 0)), p):
         vals = []
         for f in range(F):
             test = (sub_demo % F) == f
             try:
-                _, gm = model._kmeans_em(sub[~test], int(K), tol=max(float(model.tol), 1e-2))
+                _, gm = model._kmeans_em(sub[~test], int(K), tol=max(float(model.tol), 1e-2),
+                                         max_iter=SELECT_EM_ITER)
             except LapsimError:
                 vals = []
                 break
@@ -77,6 +88,8 @@ def select_heldout(model, data: np.ndarray, h0: float, M: int, context: dict | N
     else:
         K = k_best
     model.k_scores_ = {k: v[0] for k, v in scores.items()}
+    if getattr(model, "_select_only", False):  # reference="auto" compares the scores before the final fit
+        return None, K, None, None
     lab, gm = model._kmeans_em(data, K)
     return lab, K, np.full(n, h0), gm
 
