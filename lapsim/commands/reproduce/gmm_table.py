@@ -4,7 +4,10 @@ For the left and right instruments (each modelled on its own joints: pitch, yaw,
 the paper's left and right models), GMM/GMR with motion primitives from adaptive mean shift, from k-means with
 the adaptive K, from fixed-bandwidth mean shift with the adaptive h0, and from adaptive mean shift without
 PCA -- each choosing its own K as the paper does -- and a second block with K held equal across the methods
-(the fixed-bandwidth and no-PCA bandwidths searched until mean shift finds the adaptive method's K).
+(the fixed-bandwidth and no-PCA bandwidths searched until mean shift finds the adaptive method's K). Beside
+the paper's rows, lapsim's addition ``adaptive_split`` (``GMM_ADDED``): adaptive mean shift with every mode cut
+into pieces contiguous in time, with its spread and a paired verdict against the paper's adaptive method
+(``comparisons["added"]``; not counted in the paper's verdict).
 
 Measures (see ``docs/learn/gmr.md``, "Reproducing Tables 1-2"):
 
@@ -36,7 +39,7 @@ from lapsim.cluster import map_jobs
 from lapsim.errors import LapsimError
 from lapsim.io import atomic_write_bytes
 
-__all__ = ["PAPER_GMM", "GMM_METHODS", "GMM_EQK_METHODS", "GMM_LABELS", "gmm_table", "format_gmm_table",
+__all__ = ["PAPER_GMM", "GMM_METHODS", "GMM_EQK_METHODS", "GMM_ADDED", "GMM_LABELS", "gmm_table", "format_gmm_table",
            "add_gmm_table_arguments", "run_gmm_table", "make_folds", "gmm_comparisons"]
 
 PAPER_GMM = {
@@ -50,13 +53,19 @@ PAPER_GMM = {
 
 GMM_METHODS = ("adaptive", "kmeans", "fixed", "adaptive_no_pca")  # each with its own K (the paper's Tables)
 GMM_EQK_METHODS = ("adaptive", "kmeans", "fixed_eqk", "adaptive_no_pca_eqk")  # K held equal
+# lapsim's additions, rows beside the paper's pipeline: adaptive mean shift whose modes are cut into pieces
+# contiguous in time (GMRModel(split_in_time=True)): a mode whose samples lie in separate time intervals (a
+# pose revisited, the handle closed at the start and again at the end) becomes one primitive per interval
+GMM_ADDED = ("adaptive_split",)
 GMM_LABELS = {"adaptive": "Adaptive mean shift", "kmeans": "K-means (adaptive K)",
               "fixed": "Fixed bandwidth (h0)", "adaptive_no_pca": "Adaptive, without PCA",
-              "fixed_eqk": "Fixed bandwidth (h for K)", "adaptive_no_pca_eqk": "Adaptive, no PCA (h0 for K)"}
+              "fixed_eqk": "Fixed bandwidth (h for K)", "adaptive_no_pca_eqk": "Adaptive, no PCA (h0 for K)",
+              "adaptive_split": "Adaptive, split in time"}
 COMPARISONS = {"adaptive < kmeans": ("adaptive", "kmeans"), "adaptive < fixed": ("adaptive", "fixed"),
                "with PCA < without PCA": ("adaptive", "adaptive_no_pca")}
 EQK_COMPARISONS = {"adaptive < kmeans": ("adaptive", "kmeans"), "adaptive < fixed": ("adaptive", "fixed_eqk"),
                    "with PCA < without PCA": ("adaptive", "adaptive_no_pca_eqk")}
+ADDED_COMPARISONS = {"split in time < adaptive": ("adaptive_split", "adaptive")}
 SEARCH_FITS = 5  # fits at most per bandwidth search for a given K
 
 
@@ -139,7 +148,7 @@ def _fold_fits(X, L, T, names, units, train, held, seed, pca_scale, equal_k: boo
         Xt, Lt, Tt = [X[i] for i in train], [L[i] for i in train], [T[i] for i in train]
         Xh, Lh, Th = [X[i] for i in held], [L[i] for i in held], [T[i] for i in held]
         out: dict[str, Any] = {}
-        methods = GMM_METHODS + (GMM_EQK_METHODS[2:] if equal_k else ())
+        methods = GMM_METHODS + (GMM_EQK_METHODS[2:] if equal_k else ()) + GMM_ADDED
         try:
             a, s = _fit(dict(primitives="adaptive", pca=True), Xt, Lt, Tt, names, units, seed, pca_scale)
         except LapsimError as exc:
@@ -149,7 +158,8 @@ def _fold_fits(X, L, T, names, units, train, held, seed, pca_scale, equal_k: boo
         fits = {"adaptive": (a, s, 1)}
         for key, kw in (("kmeans", dict(primitives="kmeans", n_components=a.K_)),
                         ("fixed", dict(primitives="fixed", bandwidth=a.h0_)),
-                        ("adaptive_no_pca", dict(primitives="adaptive", pca=False))):
+                        ("adaptive_no_pca", dict(primitives="adaptive", pca=False)),
+                        ("adaptive_split", dict(primitives="adaptive", pca=True, split_in_time=True))):
             try:
                 fits[key] = (*_fit(kw, Xt, Lt, Tt, names, units, seed, pca_scale), 1)
             except LapsimError as exc:
@@ -239,6 +249,7 @@ def gmm_table(sets: Sequence[tuple[str, str | Path]], *, folds: int = 5, seed: i
                   + (", leave-one-out" if F == M else "") + f", PCA on the {pca_scale} data)", progress)
         per_fold = []
         methods = GMM_METHODS + (GMM_EQK_METHODS[2:] if equal_k else ())
+        rows = methods + GMM_ADDED  # the paper's methods, then lapsim's additions
         # every (fold, arm) fit is one job: run here one after the other, or as Ray tasks (--cluster), in order
         fits = map_jobs(_fold_job, [(*arm_data[arm], np.setdiff1d(np.arange(M), held), held, seed + f, pca_scale,
                                       equal_k, cols[arm]) for f, held in enumerate(fold_idx) for arm in arms])
@@ -248,7 +259,7 @@ def gmm_table(sets: Sequence[tuple[str, str | Path]], *, folds: int = 5, seed: i
             for arm in arms:
                 X, L, T, names, units = arm_data[arm]
                 res = next(fits)
-                for m in methods:
+                for m in rows:
                     model = res[m].pop("model", None)
                     if figures_dir is not None and f == 0 and m == "adaptive" and model is not None:
                         from lapsim.learn.figures import gmr_figure
@@ -261,10 +272,10 @@ def gmm_table(sets: Sequence[tuple[str, str | Path]], *, folds: int = 5, seed: i
                 entry["arms"][arm] = res
                 _progress(f"  fold {f + 1}/{F}, {arm}: " + ", ".join(
                     f"{m} {res[m]['eq14_deg']:.2f}/{res[m]['held_eq14_deg'] or float('nan'):.2f} deg (K={res[m]['K']})"
-                    if "error" not in res[m] else f"{m} FAILED" for m in methods), progress)
+                    if "error" not in res[m] else f"{m} FAILED" for m in rows), progress)
             per_fold.append(entry)
         summary = {}
-        for m in methods:
+        for m in rows:
             summary[m] = {}
             for arm in arms:
                 vals = [e["arms"][arm][m] for e in per_fold]
@@ -284,9 +295,12 @@ def gmm_table(sets: Sequence[tuple[str, str | Path]], *, folds: int = 5, seed: i
         if equal_k:
             cmp["equal_k"] = {"in_sample": gmm_comparisons(per_fold, arms, EQK_COMPARISONS, "eq14_deg"),
                               "held_out": gmm_comparisons(per_fold, arms, EQK_COMPARISONS, "held_eq14_deg")}
+        cmp["added"] = {"in_sample": gmm_comparisons(per_fold, arms, ADDED_COMPARISONS, "eq14_deg"),
+                        "held_out": gmm_comparisons(per_fold, arms, ADDED_COMPARISONS, "held_eq14_deg")}
         result["sets"].append({"label": label, "path": str(ds.path), "task": ds.task, "robot": ds.robot,
                                "complete": ds.complete, "n_demos": M, "n_folds": F, "leave_one_out": F == M,
-                               "arms": arms, "methods": list(methods), "summary": summary, "comparisons": cmp,
+                               "arms": arms, "methods": list(methods), "added_methods": list(GMM_ADDED),
+                               "summary": summary, "comparisons": cmp,
                                "per_fold": per_fold})
     result["wall_s"] = time.perf_counter() - t_all
     result["verdict"] = _gmm_verdict(result["sets"][0])
@@ -355,8 +369,8 @@ def _table(s: dict, methods, main: bool) -> list[str]:
         sm = s["summary"][m]
         r = [GMM_LABELS[m]] + [_fmt(sm[a]["eq14_deg"]) for a in arms]
         if main:
-            base = m.replace("_eqk", "")
-            r += [f"{v:.2f}" for v in PAPER_GMM["rms_rotational_deg"][base][: len(arms)]]
+            paper = PAPER_GMM["rms_rotational_deg"].get(m.replace("_eqk", ""))
+            r += [f"{v:.2f}" for v in paper[: len(arms)]] if paper else ["-"] * len(arms[:2])
         r += [_fmt(sm[a]["held_eq14_deg"]) for a in arms]
         r += [_fmt(sm[a]["held_translation_mm"], 1) for a in arms]
         r += [_fmt(sm[a]["K"], 1) for a in arms]
@@ -385,6 +399,9 @@ def format_gmm_table(result: dict) -> str:
             for m in GMM_EQK_METHODS[2:]:
                 k = ", ".join(f"{a} {s['summary'][m][a]['K_matched']}/{s['summary'][m][a]['K']['n']}" for a in s["arms"])
                 lines.append(f"  {GMM_LABELS[m]}: K reached in {k} folds")
+        if s.get("added_methods"):
+            lines.append("lapsim's addition beside the paper's pipeline (not in the paper; paired verdicts below):")
+            lines += _table(s, s["added_methods"], main)
         ad = s["summary"]["adaptive"]
         lines.append("h0 (plug-in, latent units): " + ", ".join(f"{a} {_fmt(ad[a]['h0'], 3)}" for a in s["arms"])
                      + (f"   paper: left {PAPER_GMM['h0'][0]}, right {PAPER_GMM['h0'][1]}; K left 8, right 13, "
@@ -397,7 +414,7 @@ def format_gmm_table(result: dict) -> str:
                      + "; pooled over every held-out demonstration: "
                      + ", ".join(f"{a} {ad[a]['held_eq14_deg_pooled']:.2f}" if ad[a]["held_eq14_deg_pooled"] is not None
                                  else f"{a} -" for a in s["arms"]))
-        for block, title in (("own_k", "own K"), ("equal_k", "equal K")):
+        for block, title in (("own_k", "own K"), ("equal_k", "equal K"), ("added", "lapsim's addition")):
             if block not in s["comparisons"]:
                 continue
             for measure in ("held_out", "in_sample"):
