@@ -157,3 +157,29 @@ def test_measured_object_turns_are_read_from_the_physics():
     assert m["frames"]["duct clip site"]["n"] == 2 and "gallbladder hold point" in m["short"]
     assert m["frames"]["duct clip site"]["max_turn_deg"] == max(r.initial_state["objects"]["duct clip site"]["turn_deg"]
                                                                for r in results)
+
+
+def test_tracker_joint_vectors_give_the_per_channel_rms_and_max():
+    """The per-step joint-error vectors kept per joint and summed into channels at the end give each channel's
+    RMS and maximum as computed from all the errors at once."""
+    import math
+
+    from lapsim.replay.control import Tracker
+
+    rng = np.random.default_rng(3)
+    errs = rng.normal(0.0, 0.01, (50, 5))  # joints: 0 pitch, 1 yaw (hinges), 2 insertion (slide), 3 roll, 4 jaw
+    tips = rng.uniform(0.0, 0.003, 50)
+    t = Tracker(["a"])
+    t.set_joints("a", {"jaw": [4], "joint": [0, 1, 3], "slide": [2]})
+    for e, tip in zip(errs, tips):
+        t.add_joints("a", e)
+        t.add("a", "tip", float(tip))
+    r = t.report()["a"]
+    for ch, cols, scale, unit in (("joint", [0, 1, 3], 180.0 / math.pi, "deg"), ("slide", [2], 1000.0, "mm"),
+                                  ("jaw", [4], 180.0 / math.pi, "deg")):
+        e = errs[:, cols].ravel()
+        assert r[f"{ch}_rms_{unit}"] == pytest.approx(math.sqrt(np.mean(e ** 2)) * scale, rel=1e-12)
+        assert r[f"{ch}_max_{unit}"] == pytest.approx(np.abs(e).max() * scale, rel=1e-12)
+    assert r["tip_rms_mm"] == pytest.approx(math.sqrt(np.mean(tips ** 2)) * 1000.0, rel=1e-12)
+    empty = Tracker(["b"]).report()["b"]
+    assert empty["joint_rms_deg"] is None and empty["tip_max_mm"] is None

@@ -24,7 +24,7 @@ of the commanded joints for joint segments.
 from __future__ import annotations
 
 import math
-from typing import Any, Callable, Mapping
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -39,12 +39,31 @@ _MAX_LISTED = 20  # failures / violations listed in a result (all are counted)
 
 
 class Tracker:
-    """Sums of squares and maxima of the tracking errors, per arm and channel."""
+    """Sums of squares and maxima of the tracking errors, per arm and channel.
+
+    :meth:`add` takes one channel's errors; :meth:`add_joints` an arm's whole joint-error vector per control
+    step, kept per joint (three array operations a step) and summed into its channels (``joint``: hinges,
+    ``slide``: slides, ``jaw``) by :meth:`report`, with the channels given by :meth:`set_joints`."""
 
     def __init__(self, arms):
         self.ss = {a: {} for a in arms}
         self.mx = {a: {} for a in arms}
         self.n = {a: {} for a in arms}
+        self._channels: dict[str, dict[str, np.ndarray]] = {}
+        self._jss: dict[str, np.ndarray] = {}
+        self._jmx: dict[str, np.ndarray] = {}
+        self._jn: dict[str, int] = {}
+
+    def set_joints(self, arm: str, channels: Mapping[str, Sequence[int]]) -> None:
+        """Which joint indices of the arm's error vector belong to which channel (``joint``/``slide``/``jaw``)."""
+        self._channels[arm] = {ch: np.asarray(idx, dtype=int) for ch, idx in channels.items()}
+        size = 1 + max((int(i.max()) for i in self._channels[arm].values() if i.size), default=-1)
+        self._jss[arm], self._jmx[arm], self._jn[arm] = np.zeros(size), np.zeros(size), 0
+
+    def add_joints(self, arm: str, err: np.ndarray) -> None:
+        self._jss[arm] += err * err
+        np.maximum(self._jmx[arm], np.abs(err), out=self._jmx[arm])
+        self._jn[arm] += 1
 
     def add(self, arm: str, channel: str, err: np.ndarray | float) -> None:
         if isinstance(err, float):  # one value (the tip's distance): no array to build
@@ -61,16 +80,27 @@ class Tracker:
         mx[channel] = max(mx.get(channel, 0.0), float(err.max()))
         n[channel] = n.get(channel, 0) + err.size
 
+    def _merged(self, arm: str) -> tuple[dict, dict, dict]:
+        ss, mx, n = dict(self.ss[arm]), dict(self.mx[arm]), dict(self.n[arm])
+        steps = self._jn.get(arm, 0)
+        for ch, idx in self._channels.get(arm, {}).items():
+            if steps and idx.size:
+                ss[ch] = ss.get(ch, 0.0) + float(self._jss[arm][idx].sum())
+                mx[ch] = max(mx.get(ch, 0.0), float(self._jmx[arm][idx].max()))
+                n[ch] = n.get(ch, 0) + steps * int(idx.size)
+        return ss, mx, n
+
     def report(self) -> dict[str, dict[str, float | None]]:
         out = {}
         for arm in self.ss:
+            ss, mx, cnt = self._merged(arm)
             d = {}
             for ch, scale in (("joint", 180.0 / math.pi), ("slide", 1000.0), ("jaw", 180.0 / math.pi),
                               ("tip", 1000.0)):
                 unit = "deg" if ch in ("joint", "jaw") else "mm"
-                n = self.n[arm].get(ch, 0)
-                d[f"{ch}_rms_{unit}"] = math.sqrt(self.ss[arm][ch] / n) * scale if n else None
-                d[f"{ch}_max_{unit}"] = self.mx[arm][ch] * scale if n else None
+                n = cnt.get(ch, 0)
+                d[f"{ch}_rms_{unit}"] = math.sqrt(ss[ch] / n) * scale if n else None
+                d[f"{ch}_max_{unit}"] = mx[ch] * scale if n else None
             out[arm] = d
         return out
 
@@ -114,6 +144,18 @@ class Controller:
         self._tip_sid = {arm: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, f"{arm}/tip") for arm in scene.arms}
         self._frame_sid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, self.frame) if self.frame else -1
         self.tracker = Tracker(scene.arms)
+        # per arm, for the control step: the actuators' indices and command range (set_targets(clip=True) without
+        # its per-call checks: a non-finite target still goes through it, for its message)
+        self._act_idx, self._lo, self._hi = {}, {}, {}
+        for arm in scene.arms:
+            self._act_idx[arm] = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, f"{arm}/{j}")
+                                           for j in scene.joint_names[arm]], dtype=int)
+            self._lo[arm], self._hi[arm] = scene.joint_range(arm).T.copy()
+            ji = self.jaw_idx[arm]
+            idx = np.arange(len(scene.joint_names[arm]))
+            not_jaw = idx != (-1 if ji is None else ji)
+            self.tracker.set_joints(arm, {"jaw": [] if ji is None else [ji], "joint": idx[not_jaw & self.hinge[arm]],
+                                          "slide": idx[not_jaw & ~self.hinge[arm]]})
         self.ik_solves = 0
         self.ik_failures: list[dict] = []
         self.n_ik_failures = 0
@@ -255,23 +297,21 @@ class Controller:
     def _control_step(self, targets: Mapping[str, np.ndarray], tips_cmd: Mapping[str, np.ndarray] | None,
                       label) -> None:
         scene = self.scene
+        d = scene.data
         for arm, q in targets.items():
-            scene.set_targets(arm, q, clip=True)
+            q = np.asarray(q, dtype=float)
+            if q.shape != self._lo[arm].shape or not np.isfinite(q).all():
+                scene.set_targets(arm, q, clip=True)  # refuses it, naming the joint
+            d.ctrl[self._act_idx[arm]] = np.minimum(np.maximum(q, self._lo[arm]), self._hi[arm])
         scene.step(self.n_ctrl)
         self.steps += 1
         if tips_cmd is None:
             tips_cmd = self._tip_fk(targets)
+        tracker = self.tracker
         for arm in scene.arms:
-            err = scene.joint_positions(arm) - targets[arm]
-            hinge = self.hinge[arm].copy()
-            ji = self.jaw_idx[arm]
-            mask = np.ones(err.size, bool)
-            if ji is not None:
-                mask[ji] = False
-                self.tracker.add(arm, "jaw", err[ji:ji + 1])
-            self.tracker.add(arm, "joint", err[mask & hinge])
-            self.tracker.add(arm, "slide", err[mask & ~hinge])
-            self.tracker.add(arm, "tip", float(np.linalg.norm(self._tip_pos(scene.data, arm) - tips_cmd[arm])))
+            tracker.add_joints(arm, d.qpos[self.qadr[arm]] - targets[arm])
+            e = self._tip_pos(d, arm) - tips_cmd[arm]
+            tracker.add(arm, "tip", math.sqrt(float(e @ e)))
         if label is not None:
             self.label = int(label)
         if self.frames is not None and (self.steps % self.record_every == 0):
