@@ -125,6 +125,7 @@ class ObjectController(Controller):
         self.grasp = {p.arm: p for p in scene.proxies if isinstance(p, GraspProxy)}
         self.kinds = {"cut": CutProxy, "clip": ClipProxy}
         self._roll_jid: dict = {}
+        self._ik_roll: dict = {}  # arm -> the roll's index among its IK joints
         self.n_replans = 0
         self.retries: list[dict] = []
         self.misses: list[dict] = []
@@ -233,8 +234,9 @@ class ObjectController(Controller):
         q = np.array(res.q, dtype=float)
         self.ik_solves += 1
         if not full and self.roll_idx[arm] is not None:  # turn the roll toward the learned orientation
-            names = [n.split("/", 1)[1] for n in ik.joint_names]
-            r = names.index("roll")
+            r = self._ik_roll.get(arm)
+            if r is None:
+                r = self._ik_roll[arm] = [n.split("/", 1)[1] for n in ik.joint_names].index("roll")
             R_now = self._fk_rot(arm, ik, q)
             R_d = mj_quat2mat(quat)
             axis = self._roll_axis(arm, ik, q, r, R_now)
@@ -271,9 +273,8 @@ class ObjectController(Controller):
         if jid is None:
             jid = self._roll_jid[arm] = self.mj.mj_name2id(self.scene.model, self.mj.mjtObj.mjOBJ_JOINT, f"{arm}/roll")
         a = np.array(self.fk.xaxis[jid], dtype=float)
-        if self.frame is not None:
-            fid = self.mj.mj_name2id(self.scene.model, self.mj.mjtObj.mjOBJ_SITE, self.frame)
-            a = self.fk.site_xmat[fid].reshape(3, 3).T @ a
+        if self._frame_sid >= 0:
+            a = self.fk.site_xmat[self._frame_sid].reshape(3, 3).T @ a
         v = R_now.T @ a
         n = np.linalg.norm(v)
         return v / n if n > 0 else np.array([0.0, 0.0, 1.0])
