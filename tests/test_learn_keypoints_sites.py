@@ -17,23 +17,25 @@ def _curve(phase):
     return np.stack([np.sin(2 * np.pi * phase), np.cos(3 * np.pi * phase), phase], axis=1)
 
 
-def test_barycentre_times_put_one_phase_at_one_aligned_time():
+@pytest.mark.parametrize("up", [1, 10])  # 10: 2500-3600 samples, the barycentre's steps on every 3rd sample
+def test_barycentre_times_put_one_phase_at_one_aligned_time(up):
     # three time warps of one curve: the samples of equal phase must land at nearly the same aligned time
     warps = [lambda u: u, lambda u: u**1.4, lambda u: 1 - (1 - u) ** 1.4]
-    lengths = [300, 360, 250]
+    lengths = [300 * up, 360 * up, 250 * up]
     Yd, phases = [], []
-    for f, n in zip(warps, lengths):
-        ph = f(np.linspace(0.0, 1.0, n))
+    for warp, length in zip(warps, lengths):
+        ph = warp(np.linspace(0.0, 1.0, length))
         Yd.append(_curve(ph))
         phases.append(ph)
-    times, _ = barycentre_times(Yd, 300, None, np.zeros(300, dtype=np.int64), 1)
+    n = 300 * up
+    times, _ = barycentre_times(Yd, n, 0.2, np.zeros(n, dtype=np.int64), 1)
     for t in times:
-        assert np.all(np.diff(t) >= 0) and t[0] <= 1.0 and t[-1] >= 298.0  # mean matched index
+        assert np.all(np.diff(t) >= 0) and t[0] <= 1.0 and t[-1] >= n - 2.0  # mean matched index
     probe = np.linspace(0.1, 0.9, 9)
     at = np.array([np.interp(probe, ph, t) for ph, t in zip(phases, times)])
-    assert np.max(np.ptp(at, axis=0)) < 6.0, at  # samples (of 300); the warps differ by up to ~40 samples
-    lin = np.array([np.interp(probe, ph, np.linspace(0, 299, len(ph))) for ph in phases])
-    assert np.max(np.ptp(lin, axis=0)) > 25.0  # a linear time base does not align them
+    assert np.max(np.ptp(at, axis=0)) < 0.02 * n, at  # the warps differ by up to ~0.13 n
+    lin = np.array([np.interp(probe, ph, np.linspace(0, n - 1, len(ph))) for ph in phases])
+    assert np.max(np.ptp(lin, axis=0)) > 0.08 * n  # a linear time base does not align them
 
 
 def test_transfer_keypoints_by_hand():

@@ -625,6 +625,8 @@ def _cv_lam(t: np.ndarray, v: np.ndarray, w: np.ndarray, demo: np.ndarray, n_sam
     of the lowest mean error over the folds."""
     M = int(demo.max()) + 1
     F = min(5, M)
+    step = max(1, int(np.ceil(t.size / 12000.0)))  # the search on every step-th site of a dense set
+    t, v, w, demo = t[::step], v[::step], w[::step], demo[::step]
     grid = np.geomspace(1e-2, max(n_samples / 4.0, 2.0) ** 4, 13)
     err = np.zeros(grid.size)
     for f in range(F):

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from lapsim.learn.dtw import barycentre
+from lapsim.learn.dtw import barycentre, warping_path
 
 __all__ = ["barycentre_times", "dense_sites", "transfer_keypoints"]
 
@@ -15,11 +15,22 @@ def barycentre_times(Yd, n: int, window, ref_states, n_states: int):
     """Aligned time of every sample of every demonstration on a DTW barycentre of ``Yd`` (n samples, started
     from the linear-time mean; :func:`lapsim.learn.dtw.barycentre`): the mean barycentre index each sample is
     matched to. Also the reference's mean state durations there (for the fitted state)."""
-    u = np.linspace(0.0, 1.0, n)
+    # long sets: the barycentre's steps on every step-th sample (at most 1500 a curve), then one full DTW of every
+    # demonstration to it, linearly resampled to n samples (the paper's cost of one DTW per demonstration)
+    step = max(1, int(np.ceil(max(max(len(y) for y in Yd), n) / 1500.0)))
+    sub = [y[::step] for y in Yd]
+    nb = max(2, int(np.ceil(n / step)))
+    u = np.linspace(0.0, 1.0, nb)
     init = np.mean([np.stack([np.interp(u, np.linspace(0.0, 1.0, len(y)), y[:, d]) for d in range(y.shape[1])], axis=1)
-                    for y in Yd], axis=0)
-    w = None if window is None else max(1, int(np.ceil(window * max(max(len(y) for y in Yd), n))))
-    _, paths, _, _ = barycentre(Yd, init, max_iter=30, tol=2e-3, window=w)
+                    for y in sub], axis=0)
+
+    def band(a, b):
+        return None if window is None else max(1, int(np.ceil(window * max(a, b))))
+
+    bary, paths, _, _ = barycentre(sub, init, max_iter=30, tol=2e-3, window=band(max(len(y) for y in sub), nb))
+    if step > 1:
+        full = np.stack([np.interp(np.linspace(0.0, 1.0, n), u, bary[:, d]) for d in range(bary.shape[1])], axis=1)
+        paths = [warping_path(full, y, window=band(len(y), n)) for y in Yd]
     times = []
     for p, y in zip(paths, Yd):
         cnt = np.bincount(p[:, 1], minlength=len(y)).astype(np.float64)

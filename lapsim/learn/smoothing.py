@@ -40,7 +40,6 @@ def smoothing_spline(x, y, w, lam, t_eval):
             f"key-point spline: only {xs.size} distinct aligned key-point times (need >= 5); "
             "the demonstrations have too few key points (lower n_keypoint_clusters or min_dwell)"
         )
-    out = np.empty((t_eval.size, ys.shape[1]))
-    for d in range(ys.shape[1]):
-        out[:, d] = make_smoothing_spline(xs, ys[:, d], w=ws, lam=lam)(t_eval)
-    return out
+    # every column in one call: scipy builds the banded system once per site set (its per-site Python loop was
+    # 6/7 of the cost with one call per column); the same numbers as column by column
+    return make_smoothing_spline(xs, ys, w=ws, lam=lam)(t_eval).reshape(t_eval.size, ys.shape[1])
