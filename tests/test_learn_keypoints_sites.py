@@ -62,6 +62,9 @@ def test_dense_sites_aligned_and_piecewise_linear():
     np.testing.assert_allclose(v[:, 0], [0, 1, 2, 3, 4, 10, 11, 12])
     np.testing.assert_allclose(w, [1, 2, 3, 2, 1, 1, 3, 1])
     np.testing.assert_array_equal(k, [0, 0, 0, 0, 0, 1, 1, 1])
+    # the first and last samples sit at 0 and n - 1 (the paper's sets 0 and N), whatever DTW matched them to
+    t, _, _, k = dense_sites(times, keypoints, X, wts, 5, [np.array([0.5, 1.0, 2.0, 3.0, 3.5]), tmaps[1]])
+    np.testing.assert_allclose(t[k == 0], [0.0, 1.0, 2.0, 3.0, 4.0])
     # "dense": demonstration 1 re-timed piecewise linearly (0 -> 0, 1 -> 1, 2 -> 4) and read on the grid 0..4
     t, v, _, k = dense_sites(times, keypoints, X, wts, 5)
     sel = k == 1

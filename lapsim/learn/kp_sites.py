@@ -65,8 +65,9 @@ def dense_sites(times, keypoints, X, wts, n: int, tmaps=None):
         order = np.argsort(src, kind="stable")
         src, dst = src[order], np.maximum.accumulate(dst[order])
         tmap = np.interp(np.arange(len(x), dtype=np.float64), src, dst) if tmaps is None else tmaps[k]
-        if tmaps is not None:  # every sample at its own aligned time (the DTW score counts every matched sample)
-            g, vals = tmap, x
+        if tmaps is not None:  # every sample at its own aligned time (the DTW score counts every matched sample);
+            # the first and last samples at 0 and n - 1, as the paper's sets 0 and N (else the spline extrapolates there)
+            g, vals = np.r_[0.0, tmap[1:-1], n - 1.0], x
         else:
             tmap = tmap + 1e-9 * np.arange(len(x))
             g = grid[(grid >= tmap[0]) & (grid <= tmap[-1])]
