@@ -9,6 +9,7 @@ import pytest
 
 from lapsim import geometry
 from lapsim.sim import props, puncture, suture
+from lapsim.sim.scenes.davinci_tasks import TISSUE_TIMESTEP
 
 MASS = 0.01  # needle mass of the physical scene
 # the torque servo's gains, k dt^2 / I and c dt / I: at 0.3 (omega 274 rad/s, a 23 ms period) the servo
@@ -19,7 +20,7 @@ GAIN = 0.1
 
 def _bench(stitch: int = 0, **limits):
     spec = mujoco.MjSpec()
-    spec.option.timestep = 0.002
+    spec.option.timestep = TISSUE_TIMESTEP  # the scene's own step
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
     f = props.TaskFrame()
     pad = suture.add_foam_pad(spec, f)
@@ -133,8 +134,8 @@ def test_pad_dents_under_a_pressed_needle_and_springs_back():
 
 def _pull_end(b, direction, max_force, steps, speed=0.1, k=100.0, c=0.3):
     """Pull the thread's free end as a grasper would: toward a point moving at ``speed`` (m/s) along
-    ``direction`` through a hand impedance (k N/m, c N s/m: explicit on the 1 g bead, so k dt^2 / m = 0.4
-    and c dt / m = 0.6, inside the explicit limits) with the force capped at ``max_force``. (A bare force
+    ``direction`` through a hand impedance (k N/m, c N s/m: explicit on the 1 g bead, so at dt = 2.5 ms
+    k dt^2 / m = 0.63 and c dt / m = 0.75, inside the explicit limits) with the force capped at ``max_force``. (A bare force
     ramp let the bead reach 1.5 m/s over the slack and snap the stitch shut: the gap fell to 0.2 mm and
     rebounded to 0.6 mm.)"""
     bead = b.p.end_bead

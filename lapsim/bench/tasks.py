@@ -23,7 +23,9 @@ import numpy as np
 from lapsim.tasks import get_task, task_names
 
 SUBJECTS = ("S1", "S2", "S3")
-#: mean performance time (s) the oracle should keep near: the papers' figures or the trainer's 25-40 s
+#: mean performance time (s) the oracle should keep near: the papers' figures or the trainer's 25-40 s. The
+#: running suture's is paper 002's (/work/shared/papers/002_*, section VI: "in average ... 64 seconds for the
+#: suturing task", three stitches on a suturing pod, with and without HMC) +- 14 s, as the pin task's [35, 60] s holds its 48 s
 MEAN_TIME = {"tissue_division": (20.0, 45.0), "clip_deployment": (20.0, 45.0), "pin_transfer": (35.0, 60.0),
              "running_suture": (50.0, 78.0)}
 #: success rate the oracles promise over 50 seeds

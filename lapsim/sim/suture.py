@@ -14,8 +14,9 @@ The foam pad (:func:`add_foam_pad`)
     (the gap closes; the near-hard, overdamped limits of :data:`LIMIT_SOLREF` let the edges press
     0.23 mm into each other at a 3 N thread tension and do not bounce: pulled at 0.1 m/s, the gap at a
     stitch narrows monotonically to 0.3 um, and is shut at 0.85 N). Both joints are damped (about 0.5 of critical) and carry an
-    armature of 4 g so that the explicit spring stays well inside the stability limit at dt = 2 ms
-    (omega dt ~ 0.9 for the dent). Tiles collide with the robot (bit 1) and the needle (bit 2); they
+    armature of 4 g so that the explicit spring stays inside the stability limit at the scene's
+    dt = 2.5 ms (omega dt ~ 1.1 for the dent, against 2 for the semi-implicit step; the physics tests run
+    at that step). The figures above were measured at the former 2 ms step. Tiles collide with the robot (bit 1) and the needle (bit 2); they
     do not collide with each other or with the tray (explicit excludes).
 
 Why tiles and not a flex: design.md section 3 measured 3.6 x real time for a 10x10 elastic flex with
@@ -27,8 +28,9 @@ The thread (:func:`add_thread_tendon`)
     A spatial tendon from a start bead (welded to the pad's start anchor) through the stitch holes to an
     end bead (welded to the needle's tail: the swage). The holes are sites on the stitch tiles, placed at
     run time where the needle really entered and exited; a tendon through a site is a pulley, so the
-    thread slides through the holes. Its length is fixed by a tendon limit (range [0, length], stiff
-    solref: under 1 % stretch at the tensions of a stitch), so pulling it tightens the stitches, pulls
+    thread slides through the holes. Its length is fixed by a tendon limit (range [0, length], a
+    near-hard limit of :data:`LIMIT_SOLIMP` and a 5 ms time constant: 0.09 % stretch at a 3 N pull at the
+    2.5 ms step; with MuJoCo's default impedance it stretched 4.3 %), so pulling it tightens the stitches, pulls
     the edge tiles together (the gap narrows) and dents them. Since a tendon's path is fixed when the
     model is compiled, one tendon is declared per number of holes threaded (0 .. 2 n_points, the
     holes in stitch order); exactly one is limited and drawn at a time.
@@ -56,16 +58,17 @@ from lapsim import geometry
 from lapsim.errors import LapsimError
 from lapsim.sim.props import BIT_DEFAULT, BIT_NEEDLE, TaskFrame
 
-# the tiles' contacts (they win over the needle's and the tools' by priority): a 4 ms time constant (2 dt)
+# the tiles' contacts (they win over the needle's and the tools' by priority): a 5 ms time constant (2 dt at
+# the scene's 2.5 ms step, the stiffest MuJoCo allows; it was 4 ms at 2 ms)
 # instead of MuJoCo's 20 ms. With the default, a needle tip pressed into a tile sank 2 mm at 0.46 N
 # (~230 N/m: softer than the tile's own 1000 N/m spring) and slipped through the tile's side face before
 # it could reach the 0.7 N puncture force
-TILE_SOLREF = (0.004, 1.0)
+TILE_SOLREF = (0.005, 1.0)
 TILE_SOLIMP = (0.95, 0.99, 0.0005, 0.5, 2.0)
-# the tiles' joint limits (edges touching, the dent's floor): near-hard (impedance 0.99) with a 4 ms time
+# the tiles' joint limits (edges touching, the dent's floor): near-hard (impedance 0.99) with a 5 ms time
 # constant. MuJoCo's default (20 ms, 0.9) on a 5 g tile is a spring of a few N/m: a 0.8 N thread drove the
 # edges 7.5 mm through each other (a gap of -6 mm)
-LIMIT_SOLREF = (0.004, 2.0)
+LIMIT_SOLREF = (0.005, 2.0)
 LIMIT_SOLIMP = (0.99, 0.999, 0.0002, 0.5, 2.0)
 BIT_PAD = 8  # the tiles' own type: nothing accepts it, so tiles touch only what they accept
 _BOX = mujoco.mjtGeom.mjGEOM_BOX
@@ -276,7 +279,7 @@ def add_thread_tendon(spec: mujoco.MjSpec, frame: TaskFrame, pad: FoamPadLayout,
         # a point constraint (a thread carries no torque): the bead's centre stays where it is at qpos0 in
         # ``other``'s frame
         eq = spec.add_equality(type=mujoco.mjtEq.mjEQ_CONNECT, name=f"{prefix}/{name}_weld", name1=b.name,
-                               name2=other, objtype=mujoco.mjtObj.mjOBJ_BODY, solref=[0.004, 1.0])
+                               name2=other, objtype=mujoco.mjtObj.mjOBJ_BODY, solref=[0.005, 1.0])
         eq.data = connect_data()
         beads.append(b)
     holes = [h for i in range(len(pad.entry_holes)) for h in (pad.entry_holes[i], pad.exit_holes[i])]
@@ -284,7 +287,8 @@ def add_thread_tendon(spec: mujoco.MjSpec, frame: TaskFrame, pad: FoamPadLayout,
     for k in range(len(holes) + 1):
         t = spec.add_tendon(name=f"{prefix}/stage{k}", limited=mujoco.mjtLimited.mjLIMITED_TRUE,
                             range=[0.0, length], width=radius,
-                            rgba=[0.2, 0.25, 0.75, 1.0 if k == 0 else 0.0], solref_limit=[0.004, 1.0],
+                            rgba=[0.2, 0.25, 0.75, 1.0 if k == 0 else 0.0], solref_limit=[0.005, 1.0],
+                            solimp_limit=list(LIMIT_SOLIMP),  # near-hard: under 3 % stretch at 3 N
                             damping=0.0)
         for site in [f"{prefix}/start", *holes[:k], f"{prefix}/end"]:
             t.wrap_site(site)

@@ -41,8 +41,13 @@ MAX_ATTEMPTS = 4
 #: room (rad) the roll joint needs for what a tool does after its grasp: {is the RT: room}
 ROLL_NEED = {True: 3.0, False: 4.5}
 
-NOMINAL = {"reach": 1.8, "approach": 0.85, "jaw": 0.35, "lift": 0.8, "to_point": 2.6, "descend": 0.9,
-           "insert": 3.0, "retreat": 0.9, "pull": 2.2, "thread": 1.3, "back": 2.6, "present": 1.3}
+#: nominal durations (s) of the motions. The needle's free-space transports, "lift" and "back" (the LT
+#: bringing it to the next point), were 0.8 and 2.6 s: with them the 50-seed mean was 79.2 s, above the rule
+#: [50, 78] s about paper 002's 64 s (lapsim.bench.tasks.MEAN_TIME). Quicker grasps and a quicker carry to
+#: the first point were tried and cost stitches (reach 1.4 s, retreat 0.7 s: 18 of 20 seeds; to_point 2.0 s:
+#: seed 2 entered stitch 1 over 3 mm off), so those keep their pace, as the motions in the tissue do
+NOMINAL = {"reach": 1.8, "approach": 0.85, "jaw": 0.35, "lift": 0.6, "to_point": 2.6, "descend": 0.9,
+           "insert": 3.0, "retreat": 0.9, "pull": 2.2, "thread": 1.3, "back": 2.0, "present": 1.3}
 
 
 class _Needle:

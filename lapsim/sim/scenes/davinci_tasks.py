@@ -184,6 +184,12 @@ TISSUE_PARK_LIFT = 0.01
 #: its exit and the first with it ~11 cm away, inside the PSMs' reach (a longer thread would leave the
 #: first stitches slack at any pull the robot can make; the thread's slack is not simulated)
 TISSUE_THREAD_LENGTH = 0.15
+#: the physical suture's physics step (s), the robot's 2 ms made 2.5 ms: a fifth fewer steps per simulated
+#: second (issue 9 asks 20x real time while suturing; at 2 ms the oracle's run gave 16.4x). The pad's dent
+#: spring then has omega dt ~ 1.1 (the semi-implicit limit is 2); the suture's physics tests
+#: (tests/test_suture_physics.py: puncture, hinge, tear, exit, gap closure, slide-out, 10 s of random
+#: commands without a warning) run at this step. The controller's 100 Hz is every 4th step.
+TISSUE_TIMESTEP = 0.0025
 
 
 def _look_at_quat(eye, target) -> np.ndarray:
@@ -211,6 +217,7 @@ def build_running_suture_tissue(seed: int | None = None, jitter: float | None = 
     name = "davinci_running_suture_tissue"
     rng, j = _perturbation(seed, jitter, name)
     spec, arms, task_site, frame = _robot()
+    spec.option.timestep = TISSUE_TIMESTEP
     center, yaw = _pad_placement(rng, j, _turn(j, turn, name))
     pad = suture.add_foam_pad(spec, frame, center=center, yaw=yaw)
     pos, quat = suture.stitch_needle_pose(pad, 0)
