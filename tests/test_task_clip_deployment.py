@@ -155,3 +155,30 @@ def test_same_seed_same_arrays_different_seeds_differ(runs):
     other = runs[3][2]  # same subject, another seed
     n = min(len(first), len(other))
     assert np.abs(first.qpos[:n] - other.qpos[:n]).max() > 1e-3
+
+
+def test_the_oracle_holds_its_closure_while_the_duct_is_out_of_the_clips_safe_reach():
+    """The oracle closes only with the duct's axis within REACH_MARGIN of the clip's reach from the jaw-gap
+    centre; that reading agrees with the distance to the duct's polyline found by dense sampling, with a
+    duct vertex put 4 mm and 5 mm from the gap centre (inside and outside 0.75 x 6 mm)."""
+    from lapsim.sim.proxies import ClipProxy
+    from lapsim.tasks.clip_deployment import REACH_MARGIN, _beyond_reach
+
+    scene = ClipDeployment().make_scene()
+    m, d = scene.model, scene.data
+    clip = next(p for p in scene.proxies if isinstance(p, ClipProxy))
+    duct = clip.duct
+    centre = d.site_xpos[clip.jaw.site].copy()
+    answers = []
+    for offset in (0.004, 0.005):
+        k = len(duct.vertex_ids) // 2
+        adr = m.jnt_qposadr[m.body_jntadr[duct.vertex_ids[k]]]
+        d.qpos[adr:adr + 3] += centre + [offset, 0.0, 0.0] - d.xpos[duct.vertex_ids[k]]
+        mujoco.mj_kinematics(m, d)
+        p = duct.points(d)
+        u = np.linspace(0.0, 1.0, 2001)[:, None]
+        samples = np.concatenate([a + u * (b - a) for a, b in zip(p[:-1], p[1:])])
+        brute = np.linalg.norm(samples - d.site_xpos[clip.jaw.site], axis=1).min()
+        assert _beyond_reach(scene, clip) == (brute > REACH_MARGIN * clip.spec.radius + 1e-6)
+        answers.append(_beyond_reach(scene, clip))
+    assert answers == [False, True]

@@ -89,6 +89,19 @@ def clip_aim(scene: Scene, gap_at=None, n: int = 13) -> float:
     return float(grid[int(np.argmax(clearance))])
 
 
+#: the fraction of the clip's reach within which the oracle closes the applier (else it backs off and comes
+#: again): S3 seeds 5 and 29 closed at 6.0-6.4 mm of a 6 mm reach and spent the clip off the duct
+REACH_MARGIN = 0.75
+
+
+def _beyond_reach(scene: Scene, clip: ClipProxy) -> bool:
+    """The duct's axis is farther from the applier's jaw-gap centre than :data:`REACH_MARGIN` of the clip's
+    reach (the clip proxy's ``radius``; aimed right, it is a duct radius off): the duct may slip out of
+    reach while the jaws close, and a closure off it is a misplaced clip (read from the physics state)."""
+    centre = scene.data.site_xpos[clip.jaw.site]
+    return clip.duct.nearest_link(scene.data, centre, intact_only=False)[2] > REACH_MARGIN * clip.spec.radius
+
+
 def clip_errors(scene: Scene) -> list[str]:
     """The task errors of the performance: one entry per ``clip_error`` event (a clip closed on the
     artery or on nothing; only scenes built with ``artery=True`` report them), its detail string."""
@@ -253,6 +266,12 @@ class ClipDeployment(Task):
         for attempt in range(4):
             # the duct gives way under the fixed jaw: follow it until the jaws straddle the aim point
             yield from close_in(s, right, lambda: gap_at(s_clip)[0], DEPLOY, AIM_WITHIN, tries=3)
+            if _beyond_reach(scene, clip):  # closing now would spend the clip off the duct: back off, come again
+                pre_c, roll_c = clip_pose(back=0.014)
+                yield from move(s, {"right": (pre_c,)}, T["refire"], DEPLOY, roll={"right": roll_c})
+                tip_c, roll_c = clip_pose(back=0.0)
+                yield from move(s, {"right": (tip_c,)}, T["advance"], DEPLOY, roll={"right": roll_c})
+                continue
             yield from s.jaw({"right": 0.0}, T["fire"], DEPLOY)
             yield from s.hold(0.25, DEPLOY)
             if len(clip.applied) > n_before:
