@@ -1,7 +1,11 @@
 """The discrete hidden Markov model with the Bakis left-right topology (transitions i -> i, i + 1, i + 2
 only) of the key-point method (paper 001): initialisation from one segmented sequence, Baum-Welch, the
-forward pass and banded Viterbi, batched over the sequences (one vectorised step advances all of them),
-with Rabiner scaling and an optional end-state constraint. See ``docs/learn/keypoints.md``.
+forward pass and banded Viterbi over all the sequences, with Rabiner scaling and an optional end-state
+constraint. See ``docs/learn/keypoints.md``.
+
+The time-step recursions are compiled with numba (``cache=True``: compiled once per install, about 2 s, then
+loaded from ``__pycache__``); the numpy versions they replaced stay as ``_forward_numpy``, ``_backward_numpy``
+and ``_viterbi_numpy``, the references the compiled ones are tested against (``tests/test_learn_bakis_compiled.py``).
 """
 
 from __future__ import annotations
@@ -9,6 +13,7 @@ from __future__ import annotations
 from typing import Sequence
 
 import numpy as np
+from numba import njit
 from scipy import sparse
 
 from lapsim.errors import LapsimError
@@ -79,8 +84,8 @@ def _emissions(O, lengths, B):
     return E
 
 
-def _forward(O, lengths, pi, A, B, end_state: bool = False):
-    """Scaled forward pass over all sequences at once: alpha_hat (T, M, N), scales c (T, M), emissions E.
+def _forward_numpy(O, lengths, pi, A, B, end_state: bool = False):
+    """Reference (numpy, one vectorised step per sample) of :func:`_forward`. Scaled forward pass over all sequences at once: alpha_hat (T, M, N), scales c (T, M), emissions E.
 
     Rabiner's scaling at every step (``alpha_hat_t`` sums to 1, ``sum_t log c[t, m] = log P(O_m)``); after
     scaling, probabilities below ``_FLUSH`` are set to 0 (a beam pruning of paths 1e-280 times less likely than
@@ -118,8 +123,8 @@ def _forward(O, lengths, pi, A, B, end_state: bool = False):
     return alpha, c, E
 
 
-def _backward(c, E, A, alpha):
-    """Scaled backward pass with the forward pass's scales: beta_hat (T, M, N).
+def _backward_numpy(c, E, A, alpha):
+    """Reference (numpy) of :func:`_backward`. Scaled backward pass with the forward pass's scales: beta_hat (T, M, N).
 
     States pruned by the forward pass (alpha_hat = 0) are pruned here too (beta_hat = 0): without that, the
     beta of a state the forward mass has not reached can grow as (1 / emission floor)^t and overflow, and
@@ -138,6 +143,136 @@ def _backward(c, E, A, alpha):
         b = beta[t]
         np.matmul(q, AT, out=b)
         b *= keep[t]
+    return beta
+
+
+# --- the compiled recursions (numba): the same arithmetic as the numpy references above, one sample at a time,
+# without the per-step Python and numpy-call overhead that dominated (about 60 us a step for 12 sequences).
+
+
+@njit(cache=True)
+def _forward_kernel(E, lengths, pi, a0, a1, a2, end_state, flush, alpha, c):  # pragma: no cover - compiled
+    T, M, n = E.shape
+    for t in range(T):
+        for m in range(M):
+            s = 0.0
+            last = end_state and t == lengths[m] - 1
+            for i in range(n):
+                if t == 0:
+                    v = pi[i] * E[0, m, i]
+                else:
+                    v = alpha[t - 1, m, i] * a0[i]
+                    if i >= 1:
+                        v += alpha[t - 1, m, i - 1] * a1[i - 1]
+                    if i >= 2:
+                        v += alpha[t - 1, m, i - 2] * a2[i - 2]
+                    v *= E[t, m, i]
+                if last and i < n - 1:
+                    v = 0.0
+                alpha[t, m, i] = v
+                s += v
+            if not s > 0:  # also catches NaN
+                return t, m
+            c[t, m] = s
+            for i in range(n):
+                v = alpha[t, m, i] / s
+                if v < flush:
+                    v = 0.0
+                alpha[t, m, i] = v
+    return -1, -1
+
+
+@njit(cache=True)
+def _backward_kernel(c, E, a0, a1, a2, alpha, beta):  # pragma: no cover - compiled
+    T, M, n = E.shape
+    q = np.empty(n)
+    for m in range(M):
+        for i in range(n):
+            beta[T - 1, m, i] = 1.0 if alpha[T - 1, m, i] > 0 else 0.0
+    for t in range(T - 2, -1, -1):
+        for m in range(M):
+            ic = 1.0 / c[t + 1, m]
+            for i in range(n):
+                q[i] = beta[t + 1, m, i] * E[t + 1, m, i] * ic
+            for i in range(n):
+                if alpha[t, m, i] > 0:
+                    v = q[i] * a0[i]
+                    if i + 1 < n:
+                        v += q[i + 1] * a1[i]
+                    if i + 2 < n:
+                        v += q[i + 2] * a2[i]
+                    beta[t, m, i] = v
+                else:
+                    beta[t, m, i] = 0.0
+
+
+@njit(cache=True)
+def _viterbi_kernel(O, lengths, lpi, la0, la1, la2, lB, end_state):  # pragma: no cover - compiled
+    T, M = O.shape
+    n = la0.size
+    states = np.zeros((T, M), dtype=np.int64)
+    logp = np.empty(M)
+    back = np.zeros((T, n), dtype=np.int8)
+    delta = np.empty(n)
+    new = np.empty(n)
+    for m in range(M):
+        L = lengths[m]
+        for i in range(n):
+            delta[i] = lpi[i] + lB[O[0, m], i]
+        for t in range(1, L):
+            o = O[t, m]
+            for i in range(n):  # ties go to the first candidate (stay, then i - 1, then i - 2), as np.argmax
+                best = delta[i] + la0[i]
+                k = 0
+                if i >= 1:
+                    v = delta[i - 1] + la1[i - 1]
+                    if v > best:
+                        best = v
+                        k = 1
+                if i >= 2:
+                    v = delta[i - 2] + la2[i - 2]
+                    if v > best:
+                        best = v
+                        k = 2
+                back[t, i] = k
+                new[i] = best + lB[o, i]
+            for i in range(n):
+                delta[i] = new[i]
+        s = n - 1
+        if not end_state:
+            s = 0
+            for i in range(1, n):
+                if delta[i] > delta[s]:
+                    s = i
+        logp[m] = delta[s]
+        for t in range(L - 1, -1, -1):
+            states[t, m] = s
+            if t > 0:
+                s -= back[t, s]
+    return states, logp
+
+
+def _forward(O, lengths, pi, A, B, end_state: bool = False):
+    """Scaled forward pass (compiled); the same contract and results as :func:`_forward_numpy`."""
+    E = _emissions(O, lengths, B)
+    a0, a1, a2 = _bands(A)
+    alpha = np.empty_like(E)
+    c = np.ones(O.shape)
+    t, bad = _forward_kernel(E, lengths, np.ascontiguousarray(pi, dtype=np.float64), a0, a1, a2, bool(end_state),
+                             _FLUSH, alpha, c)
+    if t >= 0:
+        raise LapsimError(
+            f"Bakis HMM: sequence {bad} has zero probability under the model at sample {t} "
+            "(no left-right path explains it; more states than it has samples, or an emission of zero)"
+        )
+    return alpha, c, E
+
+
+def _backward(c, E, A, alpha):
+    """Scaled backward pass (compiled); the same contract and results as :func:`_backward_numpy`."""
+    a0, a1, a2 = _bands(A)
+    beta = np.empty_like(E)
+    _backward_kernel(c, E, a0, a1, a2, alpha, beta)
     return beta
 
 
@@ -199,6 +334,22 @@ def bakis_baum_welch(seqs: Sequence[np.ndarray], startprob, transmat, emissionpr
 def bakis_viterbi(seqs: Sequence[np.ndarray], startprob, transmat, emissionprob,
                   end_state: bool = False) -> tuple[list[np.ndarray], np.ndarray]:
     """Most likely state sequence of every symbol sequence (banded, log space); returns (paths, log-probs)."""
+    O, lengths = _pad(seqs)
+    with np.errstate(divide="ignore"):
+        la0, la1, la2 = (np.log(v) for v in _bands(np.asarray(transmat, dtype=np.float64)))
+        lB = np.ascontiguousarray(np.log(np.asarray(emissionprob, dtype=np.float64)).T)  # (K, N)
+        lpi = np.log(np.asarray(startprob, dtype=np.float64))
+    states, logp = _viterbi_kernel(O, lengths, lpi, la0, la1, la2, lB, bool(end_state))
+    if not np.all(np.isfinite(logp)):
+        bad = int(np.flatnonzero(~np.isfinite(logp))[0])
+        raise LapsimError(f"Bakis HMM: sequence {bad} has no left-right path of non-zero probability "
+                          f"({lengths[bad]} samples, {la0.size} states)")
+    return [states[: lengths[m], m].copy() for m in range(len(lengths))], logp
+
+
+def _viterbi_numpy(seqs: Sequence[np.ndarray], startprob, transmat, emissionprob,
+                   end_state: bool = False) -> tuple[list[np.ndarray], np.ndarray]:
+    """Reference (numpy, one vectorised step per sample) of :func:`bakis_viterbi`."""
     O, lengths = _pad(seqs)
     T, M = O.shape
     with np.errstate(divide="ignore"):
