@@ -23,10 +23,11 @@ from lapsim.errors import LapsimError
 __all__ = ["select_bic", "select_heldout", "SELECT_EM_ITER"]
 
 # EM iterations of every fold fit of the held-out rules: they rank K, the chosen K is then refitted to
-# convergence. From its k-means start EM moves the GMR mean little; on the shipped tissue division and
-# LASA WShape/Zshape, 5 iterations chose the K and reached the score of running EM to convergence, at
-# 0.65-0.9 of the CPU time
-SELECT_EM_ITER = 5
+# convergence. From its k-means start EM moves the GMR mean little: 10 iterations chose the K of EM to
+# convergence on every arm of the shipped sets and on LASA WShape/Zshape; 5 did too except on the running
+# suture's psm2, where the scores of K = 42-100 lie within 2 % and 5 iterations took K = 42 (0.350 of the
+# naive mean in-sample, against 0.233 at K = 100)
+SELECT_EM_ITER = 10
 
 
 def select_heldout(model, data: np.ndarray, h0: float, M: int, context: dict | None = None):
