@@ -51,6 +51,10 @@ def test_compiled_passes_equal_the_numpy_references(seed, end_state):
     np.testing.assert_allclose(c, ref[1], rtol=1e-10)
     np.testing.assert_allclose(bakis._backward(c, E, A, alpha), bakis._backward_numpy(*ref[1:], A, ref[0]),
                                rtol=1e-10, atol=1e-300)
+    beta = bakis._backward(c, E, A, alpha)
+    for got, want in zip(bakis._expect(O, lengths, E, alpha, beta, c, A, k),
+                         bakis._expect_numpy(O, lengths, E, alpha, beta, c, A, k)):
+        np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-12)
     paths, logp = bakis_viterbi(seqs, pi, A, B, end_state)
     ref_paths, ref_logp = bakis._viterbi_numpy(seqs, pi, A, B, end_state)
     np.testing.assert_allclose(logp, ref_logp, rtol=1e-12)
@@ -113,6 +117,7 @@ def test_baum_welch_equals_the_numpy_reference_pipeline(monkeypatch):
     A1, B1, hist = bakis_baum_welch(seqs, pi, A, B, n_iter=6, tol=-np.inf, end_state=True)
     monkeypatch.setattr(bakis, "_forward", bakis._forward_numpy)
     monkeypatch.setattr(bakis, "_backward", bakis._backward_numpy)
+    monkeypatch.setattr(bakis, "_expect", bakis._expect_numpy)
     A2, B2, hist2 = bakis_baum_welch(seqs, pi, A, B, n_iter=6, tol=-np.inf, end_state=True)
     np.testing.assert_allclose(A1, A2, rtol=1e-10, atol=1e-14)
     np.testing.assert_allclose(B1, B2, rtol=1e-10, atol=1e-14)

@@ -3,9 +3,10 @@ only) of the key-point method (paper 001): initialisation from one segmented seq
 forward pass and banded Viterbi over all the sequences, with Rabiner scaling and an optional end-state
 constraint. See ``docs/learn/keypoints.md``.
 
-The time-step recursions are compiled with numba (``cache=True``: compiled once per install, about 2 s, then
-loaded from ``__pycache__``); the numpy versions they replaced stay as ``_forward_numpy``, ``_backward_numpy``
-and ``_viterbi_numpy``, the references the compiled ones are tested against (``tests/test_learn_bakis_compiled.py``).
+The time-step recursions and the E-step's expected counts are compiled with numba (``cache=True``: compiled
+once per install, about 3 CPU-s, then loaded from ``__pycache__``); the numpy versions they replaced stay as
+``_forward_numpy``, ``_backward_numpy``, ``_expect_numpy`` and ``_viterbi_numpy``, the references the compiled
+ones are tested against (``tests/test_learn_bakis_compiled.py``).
 """
 
 from __future__ import annotations
@@ -276,6 +277,59 @@ def _backward(c, E, A, alpha):
     return beta
 
 
+def _expect_numpy(O, lengths, E, alpha, beta, c, A, n_symbols):
+    """Reference (numpy) of :func:`_expect`: expected transition counts xi (N, N) and emission counts (N, K)."""
+    T, M, n = E.shape
+    tmask = (np.arange(T)[:, None] < lengths[None, :]).astype(np.float64)  # (T, M)
+    xmask = (np.arange(T - 1)[:, None] < (lengths[None, :] - 1)).astype(np.float64)
+    onehot = sparse.csr_matrix((tmask.ravel(), (O.ravel(), np.arange(T * M))), shape=(n_symbols, T * M))
+    gamma = alpha * beta
+    gamma *= tmask[:, :, None]
+    # xi summed over time: S[i, j] = sum_t alpha_t(i) b_j(o_t+1) beta_t+1(j) / c_t+1, then xi = A * S
+    Q = beta[1:] * E[1:]
+    Q *= (xmask / c[1:])[:, :, None]
+    S = alpha[:-1].reshape(-1, n).T @ Q.reshape(-1, n)
+    counts = np.asarray(onehot @ gamma.reshape(T * M, n)).T  # (N, K)
+    return A * S, counts
+
+
+@njit(cache=True)
+def _expect_kernel(O, lengths, E, alpha, beta, c, n_symbols):  # pragma: no cover - compiled
+    T, M, n = E.shape
+    S = np.zeros((n, 3))  # S[i, d] = S[i, i + d] of _expect_numpy, the only entries A keeps
+    counts = np.zeros((n, n_symbols))
+    for t in range(T):
+        for m in range(M):
+            L = lengths[m]
+            if t >= L:
+                continue
+            o = O[t, m]
+            for i in range(n):
+                counts[i, o] += alpha[t, m, i] * beta[t, m, i]
+            if t < L - 1:
+                ic = 1.0 / c[t + 1, m]
+                for i in range(n):
+                    a = alpha[t, m, i] * ic
+                    if a == 0.0:
+                        continue
+                    for d in range(3):
+                        j = i + d
+                        if j < n:
+                            S[i, d] += a * beta[t + 1, m, j] * E[t + 1, m, j]
+    return S, counts
+
+
+def _expect(O, lengths, E, alpha, beta, c, A, n_symbols):
+    """Expected counts of the E-step (compiled, banded); the same results as :func:`_expect_numpy`."""
+    S, counts = _expect_kernel(O, lengths, E, alpha, beta, c, int(n_symbols))
+    n = A.shape[0]
+    xi = np.zeros((n, n))
+    for d in range(3):
+        idx = np.arange(n - d)
+        xi[idx, idx + d] = A[idx, idx + d] * S[: n - d, d]
+    return xi, counts
+
+
 def bakis_forward(seqs: Sequence[np.ndarray], startprob, transmat, emissionprob, end_state: bool = False) -> np.ndarray:
     """Log-likelihood of every symbol sequence (M,) under a Bakis HMM (forward algorithm, scaled)."""
     O, lengths = _pad(seqs)
@@ -295,35 +349,22 @@ def bakis_baum_welch(seqs: Sequence[np.ndarray], startprob, transmat, emissionpr
     Returns ``(transmat, emissionprob, history)``, ``history`` = total log-likelihood before each M-step.
     """
     O, lengths = _pad(seqs)
-    T, M = O.shape
     pi = np.asarray(startprob, dtype=np.float64)
     A = np.asarray(transmat, dtype=np.float64).copy()
     B = np.asarray(emissionprob, dtype=np.float64).copy()
-    n, K = B.shape
+    K = B.shape[1]
     total = float(lengths.sum())
-    tmask = (np.arange(T)[:, None] < lengths[None, :]).astype(np.float64)  # (T, M)
-    xmask = (np.arange(T - 1)[:, None] < (lengths[None, :] - 1)).astype(np.float64)
-    rows = np.arange(T * M)
-    onehot = sparse.csr_matrix((tmask.ravel(), (O.ravel(), rows)), shape=(K, T * M))
     history: list[float] = []
     for _ in range(int(n_iter)):
         _bands(A)
         alpha, c, E = _forward(O, lengths, pi, A, B, end_state)
         history.append(float(np.log(c).sum()))
         beta = _backward(c, E, A, alpha)
-        gamma = alpha * beta
-        gamma *= tmask[:, :, None]
-        # xi summed over time: S[i, j] = sum_t alpha_t(i) b_j(o_t+1) beta_t+1(j) / c_t+1, then xi = A * S
-        Q = beta[1:]
-        Q *= E[1:]
-        Q *= (xmask / c[1:])[:, :, None]
-        S = alpha[:-1].reshape(-1, n).T @ Q.reshape(-1, n)
-        xi = A * S
+        xi, counts = _expect(O, lengths, E, alpha, beta, c, A, K)
         r = xi.sum(axis=1)
         A_new = A.copy()
         ok = r > 0
         A_new[ok] = xi[ok] / r[ok, None]
-        counts = np.asarray(onehot @ gamma.reshape(T * M, n)).T  # (N, K)
         B = (counts + floor) / (counts + floor).sum(axis=1, keepdims=True)
         A = A_new
         if len(history) > 1 and (history[-1] - history[-2]) / total < tol:
