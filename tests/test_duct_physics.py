@@ -479,6 +479,17 @@ def _skin_vertices(m: mujoco.MjModel, d: mujoco.MjData, scn: mujoco.MjvScene) ->
     return np.array(scn.skinvert[3 * adr:3 * (adr + n)], dtype=float).reshape(n, 3)
 
 
+def _skin_is_built_shape(m: mujoco.MjModel, d: mujoco.MjData) -> tuple[mujoco.MjvScene, np.ndarray]:
+    """A drawing scene, and the skin's bind-pose vertices, checked to be what MuJoCo draws at the initial pose."""
+    scn = mujoco.MjvScene(m, 2000)
+    skin = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SKIN, "gallbladder_visual")
+    bind = np.array(m.skin_vert[3 * m.skin_vertadr[skin]:3 * (m.skin_vertadr[skin] + m.skin_vertnum[skin])],
+                    dtype=float).reshape(-1, 3)
+    mujoco.mj_kinematics(m, d)
+    np.testing.assert_allclose(_skin_vertices(m, d, scn), bind, atol=1e-6)
+    return scn, bind
+
+
 def test_the_drawn_gallbladder_dents_where_the_wall_is_pressed_and_springs_back():
     """The organ the endoscope shows is skinned on the physical wall: pressed by 0.3 N on its grasp vertex,
     the drawn surface next to that vertex sinks with it (at least 60 % of the vertex's own dent), its far
@@ -487,12 +498,7 @@ def test_the_drawn_gallbladder_dents_where_the_wall_is_pressed_and_springs_back(
 
     rig = Rig(build_clip_deployment())
     m, d = rig.m, rig.d
-    scn = mujoco.MjvScene(m, 2000)
-    skin = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SKIN, "gallbladder_visual")
-    bind = np.array(m.skin_vert[3 * m.skin_vertadr[skin]:3 * (m.skin_vertadr[skin] + m.skin_vertnum[skin])],
-                    dtype=float).reshape(-1, 3)
-    mujoco.mj_kinematics(m, d)
-    np.testing.assert_allclose(_skin_vertices(m, d, scn), bind, atol=1e-6)
+    scn, bind = _skin_is_built_shape(m, d)
     h = rig.ss.tissue["membrane"]
     body = m.body(rig.ss.tissue["hold_body"]).id
     free = np.array([m.body(b).id for b in h.free_vertex_bodies])
@@ -526,12 +532,7 @@ def test_tissue_divisions_drawn_gallbladder_bends_at_the_neck_when_the_duct_is_p
     at rest the skin is the ellipsoid it was built as."""
     rig = Rig(build_tissue_division())
     m, d = rig.m, rig.d
-    scn = mujoco.MjvScene(m, 2000)
-    skin = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SKIN, "gallbladder_visual")
-    bind = np.array(m.skin_vert[3 * m.skin_vertadr[skin]:3 * (m.skin_vertadr[skin] + m.skin_vertnum[skin])],
-                    dtype=float).reshape(-1, 3)
-    mujoco.mj_kinematics(m, d)
-    np.testing.assert_allclose(_skin_vertices(m, d, scn), bind, atol=1e-6)
+    scn, bind = _skin_is_built_shape(m, d)
     gb = m.body("gallbladder").id
     first = m.body(rig.ss.tissue["duct"].vertex_bodies[0]).id
     neck = d.site_xpos[m.site(rig.ss.tissue["duct"].anchor_sites[0]).id].copy()

@@ -1,10 +1,9 @@
 """The compiled (numba) Bakis recursions against the numpy references they replaced, hmmlearn and brute force."""
 
-import itertools
-
 import numpy as np
 import pytest
 from hmmlearn.hmm import CategoricalHMM
+from hmmlib import enumerate_paths
 
 from lapsim.errors import LapsimError
 from lapsim.learn import bakis
@@ -72,22 +71,6 @@ def test_forward_equals_hmmlearn_score():
         np.testing.assert_allclose(bakis_forward(seqs, pi, A, B), [h.score(s[:, None]) for s in seqs], rtol=1e-10)
 
 
-def _brute_force(seq, pi, A, B, end_state):
-    n = pi.size
-    best, arg = -np.inf, None
-    total = 0.0
-    for path in itertools.product(range(n), repeat=len(seq)):
-        if end_state and path[-1] != n - 1:
-            continue
-        p = pi[path[0]] * B[path[0], seq[0]]
-        for t in range(1, len(seq)):
-            p *= A[path[t - 1], path[t]] * B[path[t], seq[t]]
-        total += p
-        if p > 0 and np.log(p) > best + 1e-12:  # first of the equally likely paths in lexicographic order
-            best, arg = np.log(p), path
-    return best, arg, total
-
-
 @pytest.mark.parametrize("end_state", [False, True])
 def test_viterbi_and_forward_equal_brute_force_enumeration(end_state):
     rng = np.random.default_rng(5)
@@ -96,12 +79,13 @@ def test_viterbi_and_forward_equal_brute_force_enumeration(end_state):
             k = 3
             pi, A, B = _random_bakis(rng, n, k)
             seq = rng.integers(0, k, size=T)
-            best, arg, total = _brute_force(seq, pi, A, B, end_state)
+            total, arg, best_p = enumerate_paths(pi, A, B, seq, end_state)
             if arg is None:  # no path ends in the last state: the compiled passes say so
                 with pytest.raises(LapsimError):
                     bakis_viterbi([seq], pi, A, B, end_state)
                 continue
             paths, logp = bakis_viterbi([seq], pi, A, B, end_state)
+            best = np.log(best_p)
             assert logp[0] == pytest.approx(best, rel=1e-10, abs=1e-12)
             path_p = pi[paths[0][0]] * B[paths[0][0], seq[0]] * np.prod(
                 [A[paths[0][t - 1], paths[0][t]] * B[paths[0][t], seq[t]] for t in range(1, T)])

@@ -7,6 +7,7 @@ import types
 import numpy as np
 import pytest
 from hmmlearn.hmm import CategoricalHMM
+from hmmlib import enumerate_paths
 from scipy.spatial.transform import Rotation
 
 from lapsim.errors import LapsimError
@@ -479,24 +480,6 @@ def test_pca_with_fewer_components_rotates_onto_the_leading_axes(demos):
 # --- regressions found on recorded sets -------------------------------------------------------------------
 
 
-def _brute_force(pi, A, B, seq, end_state):
-    """P(O) and the best path by enumerating every state sequence (tiny models only)."""
-    import itertools
-
-    n = A.shape[0]
-    total, best, best_p = 0.0, None, -1.0
-    for path in itertools.product(range(n), repeat=len(seq)):
-        if end_state and path[-1] != n - 1:
-            continue
-        p = pi[path[0]] * B[path[0], seq[0]]
-        for t in range(1, len(seq)):
-            p *= A[path[t - 1], path[t]] * B[path[t], seq[t]]
-        total += p
-        if p > best_p:
-            best, best_p = path, p
-    return total, np.array(best), best_p
-
-
 def test_end_state_forward_and_viterbi_equal_brute_force():
     rng = np.random.default_rng(5)
     pi, A, B = _random_bakis(rng, N=4, K=3)
@@ -504,14 +487,14 @@ def test_end_state_forward_and_viterbi_equal_brute_force():
     ll = bakis_forward(seqs, pi, A, B, end_state=True)
     paths, logp = bakis_viterbi(seqs, pi, A, B, end_state=True)
     for m, s in enumerate(seqs):
-        total, best, best_p = _brute_force(pi, A, B, s, end_state=True)
+        total, best, best_p = enumerate_paths(pi, A, B, s, end_state=True)
         assert ll[m] == pytest.approx(np.log(total), rel=1e-12)
         np.testing.assert_array_equal(paths[m], best)
         assert logp[m] == pytest.approx(np.log(best_p), rel=1e-12)
         assert paths[m][-1] == A.shape[0] - 1
     # unconstrained: the brute force over all end states
     ll_free = bakis_forward(seqs, pi, A, B)
-    assert ll_free[0] == pytest.approx(np.log(_brute_force(pi, A, B, seqs[0], end_state=False)[0]), rel=1e-12)
+    assert ll_free[0] == pytest.approx(np.log(enumerate_paths(pi, A, B, seqs[0], end_state=False)[0]), rel=1e-12)
 
 
 def test_end_state_baum_welch_equals_brute_force_posteriors():
