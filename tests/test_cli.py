@@ -46,7 +46,7 @@ def test_scenes_table_lists_every_scene_with_its_dof(capsys):
     for name, cells in rows.items():
         assert cells[1] == ("laptrainer" if name.startswith("laptrainer") else "davinci")
         assert int(cells[2]) == (10 if name.startswith("laptrainer") else 14)
-        assert float(cells[5]) <= 0.002
+        assert float(cells[5]) <= 0.0025  # the scene contract's bound (tests/test_contract_scenes.py)
 
 
 def test_record_refuses_bad_arguments_cleanly(tmp_path, capsys):

@@ -3,7 +3,8 @@
 - the naming contract: the robot's actuated joints ``<arm>/<joint>`` in order, one position servo per
   joint named after it, the ``rcm``/``shaft``/``tip``/``grasp`` sites and the ``tool``/``jaw`` bodies of
   every arm, the ``endoscope`` camera and the ``task`` site;
-- a timestep of at most 2 ms;
+- a timestep of at most 2.5 ms (2 ms everywhere but the physical suture, which steps at 2.5 ms since 8b8c9e9;
+  tests/test_suture_physics.py proves its puncture, tear, thread and random-command stability at that step);
 - 1 s of seeded random position targets inside the joint ranges (a new target every 0.1 s) steps with
   zero MuJoCo warnings and no NaN (and, on the trainer, the joints stay inside their ranges).
 
@@ -18,6 +19,8 @@ import numpy as np
 import pytest
 
 from lapsim.sim import load_scene, scene_names
+
+MAX_TIMESTEP = 0.0025
 from lapsim.sim.scene import random_targets
 
 #: the naming contract, written out from the robots' READMEs (models/*/README.md)
@@ -75,7 +78,7 @@ def test_naming_contract(scene):
         assert m.body_parentid[jaw] == _id(m, mujoco.mjtObj.mjOBJ_BODY, f"{a}/tool")
     assert _id(m, mujoco.mjtObj.mjOBJ_CAMERA, "endoscope") >= 0
     assert _id(m, mujoco.mjtObj.mjOBJ_SITE, "task") >= 0
-    assert scene.timestep <= 0.002
+    assert scene.timestep <= MAX_TIMESTEP
 
 
 def test_one_second_of_random_commands_is_clean(scene):
