@@ -32,6 +32,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from scipy.sparse import coo_matrix
 from scipy.spatial import cKDTree
 
 from lapsim.errors import LapsimError
@@ -55,7 +56,7 @@ def _check_X(X) -> np.ndarray:
 
 def _pairs(tree_q: cKDTree, tree_p: cKDTree, r: float):
     sdm = tree_q.sparse_distance_matrix(tree_p, r, output_type="ndarray")
-    return sdm["i"].astype(np.int64), sdm["j"].astype(np.int64), sdm["v"]
+    return sdm["i"], sdm["j"], sdm["v"]
 
 
 def pilot_density(X, h0: float, cutoff: float = 4.0, ref=None, ref_weights=None) -> np.ndarray:
@@ -119,36 +120,53 @@ class _Neighbours:
             idx = np.nonzero(band == b)[0]
             if idx.size:
                 self.groups.append((idx, cKDTree(X[idx]), float(h[idx].max())))
+        self._pw = None
+
+    def weights(self, pw: np.ndarray, D: int) -> np.ndarray:
+        """Per reference point: [x_j pw_j / h_j^(D+2) (D columns), pw_j / h_j^(D+2), pw_j / h_j^D]."""
+        if self._pw is not pw:
+            c = pw / self.h ** (D + 2)
+            self._cols = np.column_stack([self.X * c[:, None], c, pw / self.h**D])
+            self._pw = pw
+        return self._cols
 
 
 def _shift_step(nbr: _Neighbours, Y: np.ndarray, kernel: str, D: int, pw: np.ndarray):
-    """One mean-shift step for all rows of Y. Returns (new positions, density-like intensity, n_neighbours)."""
+    """One mean-shift step for all rows of Y. Returns (new positions, density-like intensity, n_neighbours).
+
+    The pairs within each band's support are gathered first; the numerator, denominator and intensity of Eq. 7
+    are then one sparse (row x point) kernel matrix times per-point columns, the neighbour weight one bincount."""
     S = Y.shape[0]
-    num = np.zeros((S, D))
-    den = np.zeros(S)
-    dens = np.zeros(S)
-    cnt = np.zeros(S)
     tq = cKDTree(Y)
+    ii, jj, vv = [], [], []
     for idx, tree, hmax in nbr.groups:
         i, jl, v = _pairs(tq, tree, nbr.reach * hmax)
-        if i.size == 0:
-            continue
-        j = idx[jl]
+        if i.size:
+            ii.append(i)
+            jj.append(idx[jl])
+            vv.append(v)
+    C = D + 3
+    if ii:
+        i, j, v = np.concatenate(ii), np.concatenate(jj), np.concatenate(vv)
         hj = nbr.h[j]
-        u = (v / hj) ** 2
         if kernel == "flat":
             keep = v <= hj
-            kval = np.ones_like(u)
+            i, j = i[keep], j[keep]
+            kval = np.ones(i.size)
         else:
+            u = (v / hj) ** 2
             keep = u <= nbr.reach**2
-            kval = np.exp(-0.5 * u)
-        i, j, hj, kval = i[keep], j[keep], hj[keep], kval[keep]
-        w = kval * pw[j] / hj ** (D + 2)
-        den += np.bincount(i, weights=w, minlength=S)
-        for k in range(D):
-            num[:, k] += np.bincount(i, weights=w * nbr.X[j, k], minlength=S)
-        dens += np.bincount(i, weights=kval * pw[j] / hj**D, minlength=S)
-        cnt += np.bincount(i, weights=pw[j], minlength=S)
+            i, j = i[keep], j[keep]
+            kval = np.exp(-0.5 * u[keep])
+        # one sparse (seed x reference point) matrix of kernel values times the per-point columns gives the
+        # numerator, denominator and intensity; the neighbour weight counts the points without the kernel
+        Wk = coo_matrix((kval, (i, j)), shape=(S, nbr.X.shape[0]))
+        sums = np.empty((S, C))
+        sums[:, : D + 2] = Wk @ nbr.weights(pw, D)
+        sums[:, D + 2] = np.bincount(i, weights=pw[j], minlength=S)
+    else:
+        sums = np.zeros((S, C))
+    num, den, dens, cnt = sums[:, :D], sums[:, D], sums[:, D + 1], sums[:, D + 2]
     out = Y.copy()
     ok = den > 0
     out[ok] = num[ok] / den[ok, None]
@@ -284,7 +302,7 @@ class AdaptiveMeanShift:
             else:
                 # points outside the subsample take the pilot density of their nearest subsample point
                 # (f is smooth on the scale h0; only the subsample's bandwidths enter Eq. 7)
-                f = f_ref[cKDTree(R).query(A)[1]]
+                f = f_ref[cKDTree(R).query(A, workers=-1)[1]]
                 f[ref_idx] = f_ref
             lam = math.exp(float(np.mean(np.log(f))))
             h = h0 * np.sqrt(lam / f)
@@ -350,11 +368,11 @@ class AdaptiveMeanShift:
                     assigned[t] = k
         C = np.array(centers)
         if self.labels == "nearest":
-            labels = cKDTree(C).query(A)[1]
+            labels = cKDTree(C).query(A, workers=-1)[1]
         else:
             # each point takes the mode of its nearest valid seed (its basin of attraction)
             vs = np.nonzero(valid)[0]
-            nearest_seed = vs[cKDTree(seeds[vs]).query(A)[1]]
+            nearest_seed = vs[cKDTree(seeds[vs]).query(A, workers=-1)[1]]
             labels = assigned[nearest_seed]
         self.h0_ = h0
         self.bandwidths_ = h
