@@ -218,7 +218,8 @@ def barycentre(curves, init, *, max_iter: int = 50, tol: float = 1e-4, window: i
     return best[1], best[2], history, converged
 
 
-def barycentre_alignment(X, L, T, scale=None, window: int | None = None, *, max_iter: int = 30, tol: float = 2e-3):
+def barycentre_alignment(X, L, T, scale=None, window: int | None = None, *, max_iter: int = 30, tol: float = 2e-3,
+                         return_paths: bool = False):
     """Per-subtask alignment of every demonstration onto a DTW barycentre of that subtask's segments (the
     reference is an average, not one demonstration): (aligned (M, N, D), None, time base (N,), labels (N,),
     sample times). As :func:`lapsim.learn.gmr.align_demonstrations`'s first four, ``aligned`` holds each
@@ -226,11 +227,13 @@ def barycentre_alignment(X, L, T, scale=None, window: int | None = None, *, max_
     ``sample times`` gives every original sample of demonstration m its aligned time (T_m,), the time base at
     the mean barycentre index it is matched to. Each subtask's barycentre starts from the linear-time mean of its
     segments at their mean length (:func:`barycentre`, on the ``scale``-divided signals); the time base runs at
-    the demonstrations' median step from their mean start; the aligned values are the original ones.
+    the demonstrations' median step from their mean start; the aligned values are the original ones. With
+    ``return_paths`` a sixth item: every demonstration's DTW path over the whole set, an (L_m, 2) array of
+    (barycentre index into the time base, index of the original sample in X[m]) pairs, subtask by subtask.
     """
     M, D = len(X), X[0].shape[1]
     s = np.ones(D) if scale is None else np.asarray(scale, dtype=np.float64)
-    blocks, labels, taus = [], [], [[] for _ in range(M)]
+    blocks, labels, taus, whole = [], [], [[] for _ in range(M)], [[] for _ in range(M)]
     start = 0
     for k in np.unique(np.concatenate([np.unique(lab) for lab in L])):
         segs = [np.asarray(X[m])[np.asarray(L[m]) == k] for m in range(M)]
@@ -243,22 +246,39 @@ def barycentre_alignment(X, L, T, scale=None, window: int | None = None, *, max_
         labels.append(np.full(n, k, dtype=np.asarray(L[0]).dtype))
         for m, (p, g) in enumerate(zip(paths, segs)):
             cnt = np.bincount(p[:, 1], minlength=len(g))
-            taus[m].append(start + np.bincount(p[:, 1], weights=p[:, 0].astype(np.float64), minlength=len(g)) / cnt)
+            own = np.nonzero(np.asarray(L[m]) == k)[0]  # the segment's samples in X[m] (contiguous or not)
+            taus[m].append((own, start + np.bincount(p[:, 1], weights=p[:, 0].astype(np.float64), minlength=len(g)) / cnt))
+            whole[m].append(np.column_stack([start + p[:, 0], own[p[:, 1]]]))
         start += n
     aligned = np.concatenate(blocks, axis=1)
     dt = float(np.median([np.median(np.diff(t)) for t in T]))
     t_ref = float(np.mean([t[0] for t in T])) + dt * np.arange(aligned.shape[1])
-    times = [t_ref[0] + dt * np.concatenate(tk) for tk in taus]
+    times = []
+    for m, tk in enumerate(taus):  # in the order of X[m]'s samples, also where a subtask's samples interleave
+        tau = np.empty(len(X[m]))
+        for own, v in tk:
+            tau[own] = v
+        times.append(t_ref[0] + dt * tau)
+    if return_paths:
+        return aligned, None, t_ref, np.concatenate(labels), times, [np.concatenate(w).astype(np.int64) for w in whole]
     return aligned, None, t_ref, np.concatenate(labels), times
 
 
-def sample_rows(aligned, t_ref, times=None, X=None):
+def sample_rows(aligned, t_ref, times=None, X=None, paths=None):
     """The rows a GMR fits: (values (R, D), times (R,), demonstration of each row, position of each row in its
     demonstration). Without ``times``: the aligned array's M x N samples on the time base (every demonstration
     weighs the same at every time). With ``times`` (:func:`barycentre_alignment`) and the original demonstrations
     ``X``: every original sample at its aligned time, so that a demonstration that dwells at a place weighs there
-    as much as it has samples, as the DTW cost counts them."""
+    as much as it has samples, as the DTW cost counts them. With ``paths`` as well (:func:`barycentre_alignment`'s
+    ``return_paths``): one row per matched pair of every path, the original sample at its barycentre sample's
+    time, so a sample matched to a run of barycentre samples is a row at each of their times, as the barycentre
+    pools them and the DTW score counts them (a row's position: its sample's index in its demonstration)."""
     M, N, D = aligned.shape
+    if paths is not None:
+        P = [np.asarray(p, dtype=np.int64) for p in paths]
+        return (np.concatenate([np.asarray(x, dtype=np.float64)[p[:, 1]] for x, p in zip(X, P)]),
+                np.concatenate([np.asarray(t_ref)[p[:, 0]] for p in P]),
+                np.concatenate([np.full(len(p), m) for m, p in enumerate(P)]), np.concatenate([p[:, 1] for p in P]))
     if times is None:
         return aligned.reshape(M * N, D), np.tile(t_ref, M), np.repeat(np.arange(M), N), np.tile(np.arange(N), M)
     return (np.concatenate([np.asarray(x, dtype=np.float64) for x in X]), np.concatenate(times),

@@ -260,7 +260,9 @@ class GMRModel(Estimator):
     one-standard-error rule, or their DTW-RMSE against it, ``gmr_select``; the scores per K in ``k_scores_``); ``reference`` ("longest":
     DTW onto the longest demonstration, the paper's; "average": onto a per-subtask DTW barycentre of the segments;
     "auto": both, the one of the lower held-out DTW-RMSE (needs select_k="dtw"), in ``reference_used_``);
-    ``split_in_time`` (cut every mean-shift mode into pieces contiguous in time, ``meanshift.split_in_time``).
+    ``split_in_time`` (cut every mean-shift mode into pieces contiguous in time, ``meanshift.split_in_time``);
+    ``rows`` (the barycentre reference's rows: "samples", every original sample once at its mean matched time;
+    "pairs", every matched pair of the DTW paths, :func:`lapsim.learn.dtw.sample_rows`; "longest" fits its aligned array).
 
     Fitted attributes (paper's names): ``priors_`` (K,), ``means_`` (K, 1+D) [t, X_s], ``covariances_``
     (K, 1+D, 1+D) in the original space; ``priors_latent_``, ``means_latent_``, ``covariances_latent_``;
@@ -281,7 +283,7 @@ class GMRModel(Estimator):
         "cov": options("total", "eq13"), "em": options("lapsim", "sklearn"), "missing": options("error", "drop"),
         "meanshift": mapping(none=True), "random_state": integer(0, none=True),
         "projection": options("eq9", "moments"), "select_k": options("bic", "heldout", "cv", "dtw", none=True), "k_max": integer(2),
-        "reference": options("longest", "average", "auto"), "split_in_time": boolean(),
+        "reference": options("longest", "average", "auto"), "split_in_time": boolean(), "rows": options("samples", "pairs"),
     }
     _fitted_arrays = {
         "priors": "priors_", "means": "means_", "covariances": "covariances_", "priors_latent": "priors_latent_",
@@ -301,7 +303,8 @@ class GMRModel(Estimator):
                  reg_covar: float = 1e-6, ridge: float = 1e-9, max_iter: int = 100, tol: float = 1e-3,
                  cov: str = "total", em: str = "lapsim", missing: str = "error", meanshift: dict | None = None, random_state: int = 0,
                  projection: str = "eq9", select_k: str | None = None, k_max: int = 40,
-                 pca_scale: str | None = None, reference: str = "longest", split_in_time: bool = False):
+                 pca_scale: str | None = None, reference: str = "longest", split_in_time: bool = False,
+                 rows: str = "samples"):
         self.primitives = primitives
         self.n_components = n_components
         self.pca = pca
@@ -324,7 +327,7 @@ class GMRModel(Estimator):
         self.projection = projection
         self.select_k = select_k
         self.k_max = k_max
-        self.pca_scale, self.reference, self.split_in_time = pca_scale, reference, split_in_time
+        self.pca_scale, self.reference, self.split_in_time, self.rows = pca_scale, reference, split_in_time, rows
 
     def _check_param_combination(self) -> None:
         if self.reference == "auto" and self.select_k != "dtw":
@@ -414,10 +417,11 @@ class GMRModel(Estimator):
         # 1. alignment
         t1 = _time.perf_counter()
         align = align_demonstrations if self.reference == "longest" else _dtw.barycentre_alignment
-        aligned, r, t_ref, ref_lab, *times = align(X, L, T, scale=scale, window=self.dtw_window)
+        kw = {"return_paths": True} if self.rows == "pairs" and self.reference != "longest" else {}
+        aligned, r, t_ref, ref_lab, *times = align(X, L, T, scale=scale, window=self.dtw_window, **kw)
         timings["dtw"] = _time.perf_counter() - t1
         M, N, _ = aligned.shape
-        Ts, tt, *self._rows = _dtw.sample_rows(aligned, t_ref, *(times + [X] if times else []))
+        Ts, tt, *self._rows = _dtw.sample_rows(aligned, t_ref, *(times[:1] + [X] + times[1:] if times else []))
 
         # 2. PCA (on standardized signals, or with pca_scale="covariance" on the centred data in its units)
         t2 = _time.perf_counter()
