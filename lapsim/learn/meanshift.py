@@ -72,13 +72,21 @@ def pilot_density(X, h0: float, cutoff: float = 4.0, ref=None, ref_weights=None)
         raise LapsimError(f"mean shift: bandwidth must be positive, got {h0!r}")
     R = A if ref is None else _check_X(ref)
     w = np.ones(R.shape[0]) if ref_weights is None else np.asarray(ref_weights, dtype=np.float64)
-    out = np.zeros(n)
     tree_ref = cKDTree(R)
     block = 2048
-    for s in range(0, n, block):
-        q = A[s : s + block]
-        i, j, v = _pairs(cKDTree(q), tree_ref, cutoff * h0)
-        out[s : s + q.shape[0]] = np.bincount(i, weights=w[j] * np.exp(-0.5 * (v / h0) ** 2), minlength=q.shape[0])
+    if R is A and n <= 2 * block:
+        # the density at the reference points themselves: every pair once (i < j), plus the point itself
+        pr = tree_ref.query_pairs(cutoff * h0, output_type="ndarray")
+        i, j = pr[:, 0], pr[:, 1]
+        k = np.exp(-0.5 * (np.sqrt(((A[i] - A[j]) ** 2).sum(axis=1)) / h0) ** 2)
+        out = w + np.bincount(i, weights=w[j] * k, minlength=n) + np.bincount(j, weights=w[i] * k, minlength=n)
+    else:
+        out = np.zeros(n)
+        for s in range(0, n, block):
+            q = A[s : s + block]
+            i, j, v = _pairs(cKDTree(q), tree_ref, cutoff * h0)
+            out[s : s + q.shape[0]] = np.bincount(i, weights=w[j] * np.exp(-0.5 * (v / h0) ** 2),
+                                                  minlength=q.shape[0])
     f = out / (w.sum() * h0**D * (2.0 * math.pi) ** (D / 2.0))
     pos = f[f > 0]
     floor = pos.min() if pos.size else 1.0 / (w.sum() * h0**D * (2.0 * math.pi) ** (D / 2.0))
