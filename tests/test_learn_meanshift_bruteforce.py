@@ -60,3 +60,17 @@ def test_tree_mean_shift_equals_brute_force(adaptive):
     np.testing.assert_allclose(ms.bandwidths_, h, rtol=1e-12)
     np.testing.assert_allclose(ms.seed_modes_, modes, rtol=0, atol=1e-10)
     assert ms.n_iter_ == iters.max()
+
+
+def test_grid_cells_equal_numpy_unique_rows():
+    from lapsim.learn.meanshift import _unique_rows
+
+    rng = np.random.default_rng(3)
+    for trial in range(40):
+        n, D = int(rng.integers(1, 500)), int(rng.integers(1, 7))
+        cells = rng.integers(-int(rng.integers(1, 20)), int(rng.integers(1, 20)), size=(n, D))
+        rows, counts = _unique_rows(cells)
+        want_rows, want_counts = np.unique(cells, axis=0, return_counts=True)
+        np.testing.assert_array_equal(rows, want_rows)
+        np.testing.assert_array_equal(counts, want_counts)
+        assert counts.sum() == n

@@ -106,9 +106,15 @@ def _unique_rows(cells: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     span = cells.max(axis=0) - lo + 1
     if float(np.prod(span.astype(np.float64))) < 2.0**62:
         mult = np.concatenate([np.cumprod(span[::-1])[::-1][1:], [1]]).astype(np.int64)
-        keys = (cells - lo) @ mult
-        ukeys, first, counts = np.unique(keys, return_index=True, return_counts=True)
-        return cells[first], counts
+        keys = np.sort((cells - lo) @ mult)
+        # runs of equal keys in the sorted list (a plain sort is several times cheaper than np.unique here)
+        new = np.empty(keys.size, dtype=bool)
+        new[0] = True
+        np.not_equal(keys[1:], keys[:-1], out=new[1:])
+        starts = np.flatnonzero(new)
+        counts = np.diff(np.append(starts, keys.size))
+        # the key is a mixed-radix number: digit d is the cell's offset along axis d
+        return lo + (keys[starts, None] // mult) % span, counts
     return np.unique(cells, axis=0, return_counts=True)
 
 
