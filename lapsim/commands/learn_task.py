@@ -23,6 +23,7 @@ each as the single model's CSV would be; the report's ``outputs.trajectory_csv``
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 from typing import Any, Callable
 
@@ -124,9 +125,7 @@ def task_anchors(ds, parts, method: str) -> dict | None:
         return None
     from lapsim.learn.adapters import object_anchor, subtask_phases
     from lapsim.replay.builders import mean_jaw_profile
-    from lapsim.tasks.frames import subtask_frames
-
-    frames = subtask_frames(ds.task, ds.subtasks)
+    frames = _subtask_frames(ds)
     arms = list(dict.fromkeys(p.arm for p in parts))
     entries = []
     for k in range(len(ds.subtasks)):
@@ -138,6 +137,23 @@ def task_anchors(ds, parts, method: str) -> dict | None:
             entry["jaw"] = [float(v) for v in mean_jaw_profile(ds, arm, k, _ANCHOR_JAW_SAMPLES)]
             entries.append(entry)
     return {"phases": subtask_phases(ds), "parts": entries}
+
+
+@functools.lru_cache(maxsize=8)
+def _nominal_scene(task_name: str):
+    """The nominal scene of a registered task (what the subtask-frame rules read: a pin's goal target), or None."""
+    from lapsim.tasks import get_task, task_names
+
+    return get_task(task_name).make_scene(None) if task_name in task_names() else None
+
+
+def _subtask_frames(ds) -> list:
+    """The object frame of each subtask of ``ds``, with the task's nominal scene: without it the rules cannot name
+    the target a "Pin pinK" subtask acts on (its goal is in the scene's layout), and the placements were learned
+    in the start frame alone, so a learned release landed where the transport happened to end."""
+    from lapsim.tasks.frames import subtask_frames
+
+    return subtask_frames(ds.task, ds.subtasks, scene=_nominal_scene(str(ds.task)))
 
 
 def task_summary_lines(rep: dict) -> list[str]:
@@ -175,10 +191,8 @@ def learn_tpgmm(ds, k, *, arm, space, primitives, pca, seed, timings, want_figur
     from lapsim.errors import LapsimError
     from lapsim.learn.adapters import object_part_data
     from lapsim.learn.tpgmm import TPGMMModel
-    from lapsim.tasks.frames import subtask_frames
-
     ds.require_frames("--method tpgmm (a model in the object frames)")
-    frames = subtask_frames(ds.task, ds.subtasks)
+    frames = _subtask_frames(ds)
     frame = frames[k]
     if frame is not None and frame not in ds.frame_names:
         raise LapsimError(f"{ds.path}: subtask {k} ({ds.subtasks[k]}) acts on object frame {frame!r}, which the "

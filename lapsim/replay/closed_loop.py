@@ -21,6 +21,15 @@ of the per-frame Gaussians), and tracks it in Cartesian space through the IK
   arm in this subtask, the grasp proxy must hold something (a cut / clip event must have come). A miss is
   retried as a human would: the jaw opens, the tip goes back to where the closing began (planned again from
   where the object is now) and the jaw closes again, at most ``max_retries`` times.
+- **placements** (a part that expects ``pin_placed``): over the ``_PLACE_S`` before the learned jaw opens, and
+  while it opens, the held pin is read from the physics and the rest of the plan turned about its foot toward
+  upright and shifted toward ``_PLACE_DROP`` above the target (:meth:`ObjectController._place_correct`). The
+  averaged first placement of the shipped set carries pin 1 about 19 deg tilted and 4.5 mm above the face: let
+  go like that it rights itself as it lands and its foot slides 4-6 mm, off the 5 mm target. A placement whose
+  ``pin_placed`` did not come is redone from the grasp before it.
+- **near a pin** the path is the demonstrations' seen from the pin alone (:meth:`ObjectController._near_weight`):
+  the start frame's share swept the jaws into a pin that stood elsewhere than in the demonstrations, and
+  knocked it over.
 """
 
 from __future__ import annotations
@@ -37,6 +46,11 @@ __all__ = ["ObjectController", "is_object_model", "object_plan_summary"]
 
 _IK_RATE = 25.0  # Hz: Cartesian targets solved by the IK (joints interpolated between them at the control rate)
 _MIN_STEPS = 2
+_NEAR_IN, _NEAR_OUT = 0.015, 0.03  # m: near a pin the path is planned in the pin's frame alone (_near_weight)
+_PLACE_S = 0.6  # s before the learned release over which the held pin's foot is brought over its target
+_PLACE_GAIN = 0.25  # fraction of the measured foot error added to the plan per IK step
+_PLACE_MAX = 0.03  # m: a foot farther than this from the target is not over it (nothing to correct)
+_PLACE_DROP = 0.001  # m: the pin's foot is let go this high above the target (as the oracle does)
 
 
 def is_object_model(source) -> bool:
@@ -129,6 +143,7 @@ class ObjectController(Controller):
         self.n_replans = 0
         self.retries: list[dict] = []
         self.misses: list[dict] = []
+        self.placements: list[dict] = []  # per placement: the foot's distance from its target when the check began
         # per arm, every plan: (time, subtask, object frame name or None, its pose then or None, (n, 3) path)
         self.planned: dict[str, list] = {arm: [] for arm in scene.arms}
         # per arm: (time, subtask, tip position) at every IK step, what the tool did
@@ -179,11 +194,16 @@ class ObjectController(Controller):
             else:
                 m_p, c_p = time_gmr(model.priors_, model.means_[:, p], model.covariances_[:, p], u)
             means[:, p] = m_p @ A[p].T + b[p]
+            if p == 1:
+                local_obj = m_p
             covs[:, p] = np.einsum("ij,tjk,lk->til", A[p], c_p, A[p])
         if P == 2:
             covs[:, 0] += ((sigma * u) ** 2)[:, None, None] * np.eye(3)
             covs[:, 1] += ((sigma * (1.0 - u)) ** 2)[:, None, None] * np.eye(3)
         pos, _ = gaussian_product(means, covs)
+        near = self._near_weight(part, local_obj) if P == 2 else None
+        if near is not None:  # close to a pin the motion is the demonstrations' seen from the pin (module docstring)
+            pos = (1.0 - near)[:, None] * pos + near[:, None] * means[:, 1]
         # orientation: the mean seen from each frame, weighted by each frame's certainty at that phase
         quat_src = part.quat
         src_u = np.linspace(0.0, 1.0, quat_src.shape[0])
@@ -198,6 +218,8 @@ class ObjectController(Controller):
             w0 = 1.0 / np.trace(covs[:, 0], axis1=1, axis2=2)
             w1 = 1.0 / np.trace(covs[:, 1], axis1=1, axis2=2)
             w = w1 / (w0 + w1)
+            if near is not None:
+                w = np.maximum(w, near)
             quat = _slerp_rows(q_world[0], q_world[1], w)
         delta = getattr(self, "_held_delta", {}).get(arm)
         if delta is not None:  # the held object goes where the demonstrations took theirs, however it sits now
@@ -210,6 +232,16 @@ class ObjectController(Controller):
             pos = pos + fade[:, None] * (p0 - pos[0])[None, :]
             quat = _slerp_rows(quat, np.broadcast_to(np.asarray(q0, float), quat.shape), fade)
         return pos, quat, obj
+
+    def _near_weight(self, part, local_obj):
+        """(len(u),) weight of the object frame alone where the learned path, seen from the object, comes within
+        ``_NEAR_OUT`` of it (full within ``_NEAR_IN``); None on scenes without pins. A pin stands free on the pod
+        and falls when the jaws sweep into it: near it the tool must move as the demonstrations did relative to
+        the pin (behind it along the jaws, then in), not as they did relative to where the tool started."""
+        if "pin_bodies" not in self.scene.spec.tissue or part.info.get("frame") is None:
+            return None
+        d = np.linalg.norm(local_obj, axis=1)
+        return _smooth((_NEAR_OUT - d) / (_NEAR_OUT - _NEAR_IN))
 
     def _held_correction(self, arm, part, start):
         """When the arm holds the object it held in the demonstrations at this subtask's start: the difference
@@ -316,6 +348,9 @@ class ObjectController(Controller):
         # closings of the learned jaw: index where it ends (the profile's minimum after a fall) per arm
         closings = {arm: self._closings(jaw[arm]) for arm in parts}
         tries = {arm: 0 for arm in parts}
+        # a placement (pin_placed expected): before the learned jaw opens, the held object's foot is brought over
+        # the subtask's target as the physics has them (a human looks before letting go)
+        places = {arm: self._place_window(arm, part, jaw[arm]) for arm, part in parts.items()}
         i = 0
         close_start_time = {arm: scene.time for arm in parts}
         while i < n:
@@ -344,6 +379,9 @@ class ObjectController(Controller):
                 base[arm] = targets[arm]
                 self.executed[arm].append((scene.time, k, scene.tip_pose(arm)[0]))
             for arm, part in parts.items():
+                win = places[arm]
+                if win is not None and win[0] <= i <= win[1]:
+                    self._place_correct(arm, part, plans[arm], i, n)
                 if jaw[arm] is not None and i in closings[arm]["start"]:
                     close_start_time[arm] = scene.time
                 # confirm a closing the demonstrations confirmed; retry a miss
@@ -379,6 +417,76 @@ class ObjectController(Controller):
                         plans[arm][2] = obj
                         self.n_replans += 1
                         self.planned[arm].append((scene.time, k, part.info["frame"], obj, plans[arm][0].copy()))
+
+    def _place_window(self, arm, part, jaw):
+        """(first, last) IK step of the placement correction of ``part``: from ``_PLACE_S`` before its learned jaw
+        first opens on the held object to the end of that opening; None where the part places nothing (or in the open-loop baseline)."""
+        if self.open_loop or jaw is None or jaw.size < 3 or "pin_placed" not in part.info.get("expects", []):
+            return None
+        if part.info.get("frame") is None or "pin_bodies" not in self.scene.spec.tissue:
+            return None
+        rise = np.flatnonzero(np.diff(jaw) > 1e-4)
+        for i0 in rise:
+            i0 = int(i0)
+            j = i0 + 1
+            while j < jaw.size and jaw[j] >= jaw[i0] - 0.02 and jaw[j] - jaw[i0] <= 0.1:
+                j += 1
+            if j < jaw.size and jaw[j] - jaw[i0] > 0.1:  # the opening that lets go (not a wiggle of the average)
+                while j + 1 < jaw.size and jaw[j + 1] > jaw[j] + 1e-6:
+                    j += 1
+                steps = int(round(_PLACE_S * _IK_RATE))
+                return max(1, i0 - steps), j  # on while the jaw opens, until the grasp lets go
+        return None
+
+    def _held_foot(self, arm):
+        """The foot (body origin) and axis (body z) of the pin held by ``arm``, task frame; None when it holds none."""
+        g = self.grasp.get(arm)
+        t = self.scene.spec.tissue
+        if g is None or g.held is None:
+            return None
+        pin = next((k for k, v in t.get("grip_bodies", {}).items() if v == g.held), None)
+        if pin is None or pin not in t.get("pin_bodies", {}):
+            return None
+        pos, R = self.scene.body_pose(t["pin_bodies"][pin], matrix=True)
+        return np.asarray(pos, float), np.asarray(R[:, 2], float)
+
+    def _place_correct(self, arm, part, plan, i, n):
+        """Bring the held pin over its target as the physics has them now, as a human looks before letting go:
+        turn the rest of the plan about the pin's foot by a fraction of the turn that stands the pin upright,
+        and shift it by a fraction of the foot's offset from ``_PLACE_DROP`` above the target. The commands reach
+        the tip within a few steps, so gains below one converge over the window without overshoot. (A pin
+        released tilted in the jaws, or high above the face, rights itself as it lands and its foot slides off.)"""
+        from lapsim.geometry import axis_angle_matrix, mj_mat2quat, multiply
+
+        held = self._held_foot(arm)
+        if held is None:
+            return
+        foot, axis = held
+        target = np.asarray(self.reader.pose(part.info["frame"])[0], float)
+        e = target + np.array([0.0, 0.0, _PLACE_DROP]) - foot
+        dist = float(np.linalg.norm(e[:2]))
+        tilt = float(np.degrees(np.arccos(np.clip(axis[2], -1.0, 1.0))))
+        if not self.placements or self.placements[-1]["subtask"] != self.label or self.placements[-1]["arm"] != arm:
+            self.placements.append({"time": self.scene.time, "arm": arm, "subtask": self.label,
+                                    "frame": part.info["frame"], "error_mm": dist * 1000.0,
+                                    "height_mm": float(foot[2] - target[2]) * 1000.0, "tilt_deg": tilt})
+        last = self.placements[-1]
+        last.update(final_error_mm=dist * 1000.0, final_height_mm=float(foot[2] - target[2]) * 1000.0,
+                    final_tilt_deg=tilt)
+        if float(np.linalg.norm(e)) > _PLACE_MAX:  # not over this target at all: leave the plan
+            return
+        up = np.array([0.0, 0.0, 1.0])
+        c = np.cross(axis, up)
+        s = float(np.linalg.norm(c))
+        if s > 1e-6 and self.full_wrist[arm]:
+            R = axis_angle_matrix(c / s, _PLACE_GAIN * math.atan2(s, float(axis @ up)))
+            tip = plan[0][i]
+            plan[0][i + 1:] = plan[0][i + 1:] + (np.eye(3) - R) @ (foot - tip)
+            qc = mj_mat2quat(R)
+            plan[1][i + 1:] = multiply(np.broadcast_to(qc, plan[1][i + 1:].shape), plan[1][i + 1:])
+        if e[2] > 0.0:  # only down: a pin foot below the drop height is on its way to the face already
+            e[2] = 0.0
+        plan[0][i + 1:] = plan[0][i + 1:] + _PLACE_GAIN * e
 
     @staticmethod
     def _closings(jaw):
@@ -440,7 +548,10 @@ class ObjectController(Controller):
         for arm, part in by_k[k].items():
             if "pin_placed" not in part.info.get("expects", []):
                 continue
-            if any(e.kind == "pin_placed" and e.arm == arm and e.time >= t_start for e in self.scene.events):
+            frame = part.info.get("frame") or ""
+            goal = frame[len("target_"):] if frame.startswith("target_") else None  # placed on ITS target
+            if any(e.kind == "pin_placed" and e.arm == arm and e.time >= t_start
+                   and (goal is None or str(e.detail).endswith(":" + goal)) for e in self.scene.events):
                 continue
             self.misses.append({"time": self.scene.time, "arm": arm, "subtask": k, "kind": "pin_placed"})
             if redone.get(k, 0) >= self.max_retries:

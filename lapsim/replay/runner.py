@@ -161,7 +161,8 @@ def replay(source: Any, task: Any, *, jitter_seed: int | None = None, demoset=No
                 "tolerance_of_span": limit_tol},
         plan=plan.summary(), initial_state=initial, frames=runner.frames, scene_obj=scene if record else None,
         closed_loop=({"n_replans": runner.n_replans, "misses": runner.misses, "retries": runner.retries,
-                      **({"carries": runner.carries} if hasattr(runner, "carries") else {})}
+                      **({"carries": runner.carries} if hasattr(runner, "carries") else {}),
+                      **({"placements": runner.placements} if getattr(runner, "placements", None) else {})}
                      if isinstance(runner, ObjectController) else None),
         planned=({"planned": runner.planned, "executed": runner.executed}
                  if isinstance(runner, ObjectController) and record else None))
