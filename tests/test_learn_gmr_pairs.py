@@ -105,3 +105,30 @@ def test_pairs_rows_count_every_matched_pair_and_beat_the_naive_mean(tmp_path):
     g.save(tmp_path / "m.npz")
     back = GMRModel.load(tmp_path / "m.npz")
     assert back.rows == "pairs" and np.array_equal(back.predict()[0], g.predict()[0])
+
+
+def test_bench_runs_gmr_on_the_pairs_beside_gmr_through_the_user_path(tmp_path):
+    import json
+
+    from lapsim.bench import learn_real
+
+    s = make_demonstrations(5, 2, 150, seed=6, warp=0.45)
+    csvs = []
+    for i, d in enumerate(s.demos):  # in mm, as the LASA files are written
+        csvs.append(tmp_path / "csv" / f"demo{i}.csv")
+        csvs[-1].parent.mkdir(exist_ok=True)
+        learn_real._write_csv(csvs[-1], ["t", "x", "y", "z"],
+                              np.column_stack([np.arange(len(d)) / s.rate, 1e3 * d, np.zeros(len(d))]))
+    mp = tmp_path / "csv" / "mapping.json"
+    mp.write_text(json.dumps({"task": "gen", "robot": "hand", "time": "t", "length_unit": "mm",
+                              "arms": {"hand": {"tip_position": ["x", "y", "z"]}}}))
+    assert "gmr_pairs" not in learn_real.DEFAULT_METHODS
+    rows = learn_real.score_user_path(csvs, mp, tmp_path / "work", {"hand": ["x", "y", "z"]},
+                                      methods=("gmr", "gmr_pairs"))
+    assert [r["method"] for r in rows] == ["gmr", "gmr_pairs"]
+    assert all(0.0 < r["relative"] < 1.0 for r in rows), rows
+    # the option reached the fitted model the user's file holds (the user default beside it)
+    from lapsim.learn import load
+
+    got = {m: load(tmp_path / "work" / f"{m}.npz").parts[0].model.rows for m in ("gmr", "gmr_pairs")}
+    assert got == {"gmr": gmr_mod.USER_DEFAULTS.get("rows", "samples"), "gmr_pairs": "pairs"}
