@@ -263,11 +263,12 @@ def _task_figure(task: str, rows: list[dict], recorded: dict | None, path: Path)
                         ha="center", fontsize=7)
         ax.bar(x + off, vals, width=0.4, color=colour, label=label)
     ax.set_xticks(x, [r["method"] for r in rows])
-    ax.set_ylim(0, 112)
+    ax.set_ylim(0, 132)  # the room above 100 % holds the rate labels and the legend, clear of every bar
+    ax.set_yticks(range(0, 101, 20))
     ax.set_ylabel("success over perturbed scenes (%)")
     n = max((len(r["closed"]) for r in rows), default=0)
     ax.set_title(f"{task}: n = {n} scenes per bar", fontsize=9)
-    ax.legend(fontsize=7, loc="lower right")
+    ax.legend(fontsize=7, loc="upper center", ncol=2, frameon=False)
     for j, frame in enumerate(frames):
         ax = axes[0, 1 + j]
         for p in paths:
