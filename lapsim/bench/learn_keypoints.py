@@ -111,7 +111,7 @@ def run(quick: bool = False) -> list[dict]:
     # like for like: hmmlearn's training cannot require the last state at the end, so both fits drop it here
     ours, _ = _fit(demos, end_state=False)
     peer, _ = _fit(demos, hmm_backend="hmmlearn", end_state=False)
-    rows.append({"name": "keypoints HMM stage, batched numpy Baum-Welch + banded Viterbi (no end-state constraint)",
+    rows.append({"name": "keypoints HMM stage, batched Baum-Welch + banded Viterbi compiled with numba (no end-state constraint)",
                  "seconds": ours.timings_["hmm_training_inference"],
                  "peer": "hmmlearn CategoricalHMM (scaling), same init", "peer_seconds": peer.timings_["hmm_training_inference"],
                  "n": n_demos, "notes": f"{ours.hmm_n_iter_} vs {peer.hmm_n_iter_} EM iterations; total fit CPU "
