@@ -16,7 +16,7 @@ actions, read from the physics, as grasps and cuts are elsewhere in the closed l
   needle must be presented, computed from the needle's real pose and the real grip).
 
 While the needle is in the tissue the machine's hand gives way to the tissue's load as the task's own
-oracle does (:class:`lapsim.tasks.running_suture._GivingWay`). The pieces (the turn, the tail out, the
+oracle does (:class:`lapsim.tasks.running_suture.GivingWay`). The pieces (the turn, the tail out, the
 pull, the carry and the grip bookkeeping) are the task's own (:mod:`lapsim.tasks.running_suture`,
 :mod:`lapsim.tasks.suture_handling`), driven by a machine operator: no tremor, no drift, no hesitation,
 no missed grasp, and the learned motion's duration as its tempo.
@@ -48,7 +48,7 @@ from lapsim.sim.scene import Scene
 from lapsim.tasks.base import Command
 from lapsim.tasks.motion import OracleFailure
 from lapsim.tasks.pin_transfer import grasp_proxy
-from lapsim.tasks.running_suture import _GivingWay, _PadPerformance, suture_proxy
+from lapsim.tasks.running_suture import GivingWay, PadPerformance, suture_proxy
 from lapsim.tasks.suture_handling import HANDOVER_LIFT, NOMINAL, PSI_HANDOVER, TAIL_CLEAR, UP
 
 #: the phases of the automated subtask (nominal durations, s, of the task's own script) in the order the
@@ -71,11 +71,11 @@ def machine_operator(tempo: float = 1.0) -> Operator:
     return op
 
 
-def machine_performance(scene: Scene, control_rate: float, tempo: float = 1.0) -> _PadPerformance:
+def machine_performance(scene: Scene, control_rate: float, tempo: float = 1.0) -> PadPerformance:
     """The task's performance pieces driven by :func:`machine_operator`; the scene's active script (the
     human operator's, which a collaboration loop hands tools back to) is left as it was."""
     before = getattr(scene, "active_script", None)
-    perf = _PadPerformance(scene, machine_operator(tempo), control_rate)
+    perf = PadPerformance(scene, machine_operator(tempo), control_rate)
     scene.active_script = before
     return perf
 
@@ -165,7 +165,7 @@ class SutureTakeover:
         nominal = sum(d for _, d in phases)
         tempo = float(np.clip(duration / nominal, *TEMPO_RANGE))
         perf = machine_performance(scene, self.control_rate, tempo)
-        way = _GivingWay(perf)
+        way = GivingWay(perf)
         perf.pad_push = way.pad_push
         return self._guarded(way.run(self._script(perf, pair, phases, np.asarray(poses, float), last)), scene, pair)
 
@@ -175,7 +175,7 @@ class SutureTakeover:
         except OracleFailure as exc:
             self.failures.append(f"takeover of stitch {pair + 1}: {exc}")
 
-    def _script(self, perf: _PadPerformance, i: int, phases, poses: np.ndarray, last: bool) -> Iterator[Command]:
+    def _script(self, perf: PadPerformance, i: int, phases, poses: np.ndarray, last: bool) -> Iterator[Command]:
         scene, sc, needle, lt = perf.scene, perf.sc, perf.needle, perf.lt
         proxy = suture_proxy(scene)
         label = 2 * i + 1
@@ -221,7 +221,7 @@ def _nearest(path: np.ndarray, p: np.ndarray, lo: int = 0) -> int:
     return lo + int(np.argmin(np.linalg.norm(path[lo:] - p, axis=1)))
 
 
-class _LearnedPerformance(_PadPerformance):
+class _LearnedPerformance(PadPerformance):
     """The task's performance pieces with the tools' transports taken from the learned paths: each carry of a
     tool follows the part of that tool's learned path (for this subtask, placed in the scene's object frames
     by the closed loop) between the samples nearest where the tool is and where it must go, re-anchored at
@@ -298,7 +298,7 @@ class SutureController(ObjectController):
             self.parts.setdefault(int(p.subtask), {})[p.arm] = p
         failure: list[str] = []
         perf = _LearnedPerformance(self, scene, self.task.control_rate)
-        way = _GivingWay(perf)
+        way = GivingWay(perf)
         perf.pad_push = way.pad_push
 
         def play() -> None:

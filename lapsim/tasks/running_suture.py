@@ -37,7 +37,7 @@ the LT takes its tip, the RT lets go, and the LT turns it on about its own axis 
 the run, until the stitch's gap has closed (``CLOSED_GAP``) or the thread's tension reaches
 ``PULL_TENSION``, and brings the needle, turned round, to the next point, where the RT takes it back at
 its tail; after the last stitch it pulls from the pod end point and holds the run tight. While the
-needle is in the tissue the hand gives way to the tissue's load (:class:`_GivingWay`).
+needle is in the tissue the hand gives way to the tissue's load (:class:`GivingWay`).
 
 The oracle is closed-loop: each grasp aims at where the needle really is, is checked on the grasp proxy
 and retried after a miss; the pose in which a tool really holds the needle is measured after each grasp
@@ -71,11 +71,11 @@ CLOSED_GAP = 0.0003  # m: a pull stops when the incision's gap at the stitch is 
 PULL_TENSION = 1.2  # N: ... or the thread's tension reaches this (a stitch shuts at ~0.85 N)
 PULL_REACH = 0.13  # m: the longest pull (the first stitch's needs ~0.11 m of the 0.15 m thread)
 PULL_SPEED = 0.06  # m/s: the pull's nominal speed
-YIELD_FORCE = 5e-5  # m/N per control period: how the hand gives way to the tissue's load on the needle (_GivingWay)
+YIELD_FORCE = 5e-5  # m/N per control period: how the hand gives way to the tissue's load on the needle (GivingWay)
 YIELD_STEP = 5e-5  # m per control period: the most the hand gives way (5 mm/s; the tiles pressed to their floor are stiff)
 YIELD_FADE = 0.3  # s: the time constant with which the give fades once the needle is out
 AIM_GAIN = 0.02  # per control period (0.5 s time constant): the RT's correction of the needle's centre onto the
-#                 planned circle while it drives the tip to the entry (see _PadPerformance._insert)
+#                 planned circle while it drives the tip to the entry (see PadPerformance._insert)
 PAD_TOUCH = 0.5  # N: once the tip is out, the RT stops driving where the pad pushes its tool head this hard
 PSI_END = np.deg2rad(-22.0)  # tip angle when the RT has driven it (its jaws 4 mm above the pad; -16 deg pressed them
 #                               into the tiles)
@@ -153,13 +153,13 @@ class RunningSuture(Task):
 
     # ------------------------------------------------------------------ oracle
     def oracle(self, scene: Scene, operator: Operator) -> Iterator[Command]:
-        perf = _PadPerformance(scene, operator, self.control_rate)
-        way = _GivingWay(perf)
+        perf = PadPerformance(scene, operator, self.control_rate)
+        way = GivingWay(perf)
         perf.pad_push = way.pad_push
         yield from way.run(perf.run())
 
 
-class _GivingWay:
+class GivingWay:
     """The hand gives way to the tissue, as a surgeon does who watches it deform: while the needle is in
     the tissue, each control period the load the tissue puts on the needle
     (:meth:`lapsim.sim.puncture.SutureProxy.hinge_load`, force F) moves the tools that hold it by
@@ -181,7 +181,7 @@ class _GivingWay:
     the planned circle's centre instead (``AIM_GAIN`` of the error per period, at most ``YIELD_STEP``).
     Once the needle is out, the offsets fade out over ``YIELD_FADE`` s."""
 
-    def __init__(self, perf: "_PadPerformance"):
+    def __init__(self, perf: "PadPerformance"):
         self.perf = perf
         self.scene = perf.scene
         self.proxy = suture_proxy(perf.scene)
@@ -263,15 +263,15 @@ class _GivingWay:
         return out
 
 
-class _PadPerformance(_Performance):
+class PadPerformance(_Performance):
     """The performance on the pad: the shared grasps, handovers and carries with the pad's insertion,
     tail-out and pulls (its script, :meth:`run`)."""
 
     def __init__(self, scene: Scene, operator: Operator, control_rate: float):
         super().__init__(scene, operator, control_rate)
         self.needle = _PadNeedle(scene)
-        self.pad_push: Callable[[list[str]], dict[str, np.ndarray]] | None = None  # _GivingWay.pad_push
-        self.aim: tuple[str, np.ndarray] | None = None  # (arm, planned needle centre, task frame): _GivingWay aims
+        self.pad_push: Callable[[list[str]], dict[str, np.ndarray]] | None = None  # GivingWay.pad_push
+        self.aim: tuple[str, np.ndarray] | None = None  # (arm, planned needle centre, task frame): GivingWay aims
 
     def run(self) -> Iterator[Command]:
         scene, sc, needle = self.scene, self.sc, self.needle

@@ -123,7 +123,7 @@ SUBTASKS = (
 
 class _Performance:
     """One performance of the running suture: the script, the needle and how each tool holds it (the
-    task's own script is :meth:`lapsim.tasks.running_suture._PadPerformance.run`)."""
+    task's own script is :meth:`lapsim.tasks.running_suture.PadPerformance.run`)."""
 
     def __init__(self, scene: Scene, operator: Operator, control_rate: float):
         t = scene.spec.tissue
